@@ -1,0 +1,196 @@
+"""The one configuration object: defaults are the paper's values; YAML files and CLI flags override.
+
+Its `hash()` is stable across processes and Python versions (sorted-key JSON, sha256), so every tile
+records exactly which settings built it and a refresh can tell a tile built with other settings.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from spotter.errors import InputError
+
+
+@dataclass(frozen=True)
+class SamplingConfig:
+    """Viewpoint sampling along the road graph (paper III-A1)."""
+
+    spacing_m: float = 30.0
+    views_segment: int = 4
+    views_intersection: int = 8
+    dedup_radius_m: float = 10.0
+    network: str = "drive"
+
+
+@dataclass(frozen=True)
+class ImageryConfig:
+    """Street-level crop geometry and fetch behaviour."""
+
+    width: int = 640
+    height: int = 640
+    fov_deg: float = 90.0
+    pitch_deg: float = 10.0
+    retries: int = 5
+    rate_per_s: float = 20.0
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """Local features and matching."""
+
+    backend: str = "xfeat"
+    matcher: str = "mnn"
+    db_max_keypoints: int = 2048
+    query_max_keypoints: int = 1024
+    mnn_min_cosine: float = 0.82
+    descriptor_dtype: str = "float16"
+
+
+@dataclass(frozen=True)
+class GlobalConfig:
+    """Global descriptor for retrieval."""
+
+    backend: str = "vlad"
+    clusters: int = 32
+    pca_dim: int = 256
+    codebook_samples: int = 40000
+
+
+@dataclass(frozen=True)
+class LiftConfig:
+    """Masking, 3D lifting and the OSM facade-distance filter (paper III-A3)."""
+
+    mask: str = "map"
+    depth: str = "raycast"
+    tau_dist_m: float = 1.0
+    max_depth_m: float = 80.0
+    multiview_max_deviation_m: float = 1.0
+
+
+@dataclass(frozen=True)
+class TileConfig:
+    """Tiling grid and storage."""
+
+    size_m: float = 250.0
+    halo_m: float = 60.0
+
+
+@dataclass(frozen=True)
+class LocalizerConfig:
+    """Online engine (paper III-B); every number is the paper's default."""
+
+    radius_gps_m: float = 15.0
+    radius_free_m: float = 38.0
+    lambda_init: float = 1.0
+    lambda_min: float = 0.5
+    lambda_max: float = 2.0
+    lambda_success: float = 0.85
+    lambda_failure: float = 1.30
+    heading_window_s: float = 6.0
+    heading_min_disp_m: float = 2.0
+    heading_max_dev_deg: float = 120.0
+    top_k: int = 10
+    batch_size: int = 3
+    early_stop_candidates: int = 2
+    min_homography_inliers: int = 15
+    max_neighbours: int = 8
+    neighbour_radius_m: float = 40.0
+    pnp_reproj_px: float = 4.0
+    pnp_iterations: int = 1000
+    min_pnp_inliers: int = 12
+    sigma_p0_m: float = 20.0
+    v_max_mps: float = 2.5
+    sigma_q_odo_m: float = 0.5
+    procrustes_pairs: int = 5
+    procrustes_min_span_m: float = 5.0
+    sigma_r_scale: float = 3.0
+    sigma_r_min_m: float = 2.0
+    sigma_r_max_m: float = 50.0
+    gate_margin_m: float = 22.0
+    gate_speed_factor: float = 1.5
+    tile_cache_size: int = 9
+
+
+@dataclass(frozen=True)
+class SpotterConfig:
+    """Everything that decides what a database build produces and how the localizer runs."""
+
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    imagery: ImageryConfig = field(default_factory=ImageryConfig)
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    global_desc: GlobalConfig = field(default_factory=GlobalConfig)
+    lift: LiftConfig = field(default_factory=LiftConfig)
+    tiles: TileConfig = field(default_factory=TileConfig)
+    localizer: LocalizerConfig = field(default_factory=LocalizerConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def build_dict(self) -> dict[str, Any]:
+        """The sections that shape a tile's content (the localizer's settings do not)."""
+        d = self.to_dict()
+        d.pop("localizer")
+        return d
+
+    def hash(self) -> str:
+        """Stable 16-hex-digit hash of the build-relevant settings."""
+        blob = json.dumps(self.build_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+    def override(self, overrides: dict[str, Any]) -> SpotterConfig:
+        """A copy with nested overrides applied, e.g. {"features": {"backend": "sift"}}."""
+        return _merge(self, overrides, "")
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> SpotterConfig:
+        p = Path(path)
+        if not p.is_file():
+            raise InputError(f"config file not found: {p}")
+        try:
+            data = yaml.safe_load(p.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise InputError(f"config file {p} is not valid YAML: {str(exc).splitlines()[0]}") from exc
+        if not isinstance(data, dict):
+            raise InputError(f"config file {p} must hold a mapping of sections")
+        return cls().override(data)
+
+    @classmethod
+    def load(cls, path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> SpotterConfig:
+        """Defaults, then the YAML file (if any), then CLI overrides."""
+        cfg = cls.from_yaml(path) if path else cls()
+        return cfg.override(overrides or {})
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> SpotterConfig:
+        return cls().override(data)
+
+
+def _merge(obj: Any, overrides: dict[str, Any], where: str) -> Any:
+    names = {f.name: f for f in dataclasses.fields(obj)}
+    changes: dict[str, Any] = {}
+    for key, value in overrides.items():
+        if key not in names:
+            raise InputError(f"unknown config key '{where}{key}'")
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, dict):
+                raise InputError(f"config key '{where}{key}' must be a mapping")
+            changes[key] = _merge(current, value, f"{where}{key}.")
+        else:
+            changes[key] = _coerce(value, type(current), f"{where}{key}")
+    return dataclasses.replace(obj, **changes)
+
+
+def _coerce(value: Any, kind: type, name: str) -> Any:
+    if kind is float and isinstance(value, int | float) and not isinstance(value, bool):
+        return float(value)
+    if isinstance(value, kind) and not (kind is int and isinstance(value, bool)):
+        return value
+    raise InputError(f"config key '{name}' must be {kind.__name__}, got {value!r}")
