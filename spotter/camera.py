@@ -102,9 +102,7 @@ class Camera:
     def rays(self, uv: np.ndarray) -> np.ndarray:
         """Pixels [N,2] -> world ray directions [N,3] scaled so that camera z = 1 (depth units)."""
         uv = np.asarray(uv, float)
-        d = np.stack(
-            [(uv[:, 0] - self.K.cx) / self.K.fx, (uv[:, 1] - self.K.cy) / self.K.fy, np.ones(len(uv))], axis=1
-        )
+        d = np.stack([(uv[:, 0] - self.K.cx) / self.K.fx, (uv[:, 1] - self.K.cy) / self.K.fy, np.ones(len(uv))], axis=1)
         return d @ self.pose.R
 
     def unproject(self, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:

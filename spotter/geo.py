@@ -38,9 +38,7 @@ class Projector:
         return e, n
 
     def to_latlon(self, easting, northing):
-        lon, lat = _transformers(self.epsg)[1].transform(
-            np.asarray(easting, float), np.asarray(northing, float)
-        )
+        lon, lat = _transformers(self.epsg)[1].transform(np.asarray(easting, float), np.asarray(northing, float))
         return lat, lon
 
 

@@ -9,6 +9,8 @@ import typer
 from spotter.errors import NotBuiltError
 
 
-def demo(workdir: Path = typer.Option(Path("demo-out"), help="Folder for the demo's city, database and results.")) -> None:
+def demo(
+    workdir: Path = typer.Option(Path("demo-out"), help="Folder for the demo's city, database and results."),
+) -> None:
     """Simulate a city, build its database, localize a query sequence and score it."""
     raise NotBuiltError("spotter demo is not built yet")
