@@ -1,0 +1,253 @@
+"""Tile files on disk: one Zarr v3 group per tile in a single `<tile_id>.zarr.zip` (ZipStore).
+
+Arrays are zstd-compressed (Blosc) and each is one shard, so a tile is a handful of zip members that a
+device reads straight out of the file or out of a bundle member (bytes) without unpacking. Writes go to
+a hidden temporary name in the destination folder and are renamed only once complete and checksummed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+from zarr.codecs import BloscCodec
+from zarr.core.buffer import cpu
+from zarr.storage import MemoryStore, ZipStore
+
+from spotter.errors import InputError
+from spotter.tiles.schema import SCHEMA_VERSION, VIEWPOINT_FIELDS, TileData, TileGraph
+
+TILE_SUFFIX = ".zarr.zip"
+DESCRIPTOR_DTYPES = ("float16", "int8")
+# Rows per chunk for the per-keypoint arrays; each array is then a single shard (one zip member).
+KEYPOINT_CHUNK_ROWS = 8192
+_NUMERIC_SHUFFLE = {1: "bitshuffle", 2: "shuffle", 4: "shuffle", 8: "shuffle"}
+
+
+def tile_filename(tile_id: str) -> str:
+    """File name a tile is stored under, e.g. '32631_1234_5678_250.zarr.zip'."""
+    return f"{tile_id}{TILE_SUFFIX}"
+
+
+def write_tile(tile: TileData, path: Path, descriptor_dtype: str | None = None) -> str:
+    """Write a tile atomically and return the sha256 of the written file.
+
+    `path` is the destination file, or an existing folder (the file is then `<tile_id>.zarr.zip` in it).
+    `descriptor_dtype` is float16 (default, or `tile.attrs["descriptor_dtype"]`) or int8 (quantised with
+    one scale per tile, stored in the attributes).
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / tile_filename(tile.tile_id)
+    dtype = descriptor_dtype or tile.attrs.get("descriptor_dtype", "float16")
+    if dtype not in DESCRIPTOR_DTYPES:
+        raise InputError(f"descriptor dtype must be one of {', '.join(DESCRIPTOR_DTYPES)}, got '{dtype}'")
+    _check_shapes(tile)
+    desc, scale = _encode_descriptors(tile.kp_desc, dtype)
+    attrs = _structural_attrs(tile, desc, dtype, scale)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        tmp.unlink()  # ZipStore creates the file itself
+        store = ZipStore(tmp, mode="w")
+        try:
+            _write_group(store, tile, desc, attrs)
+        finally:
+            store.close()
+        digest = _sha256(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return digest
+
+
+def read_tile(source: Path | bytes, dequantize: bool = True) -> TileData:
+    """Load a tile from its file or from the file's bytes; int8 descriptors come back as float16 by default."""
+    group = _open_group(source)
+    attrs = _checked_attrs(group)
+    vp = group["viewpoints"]
+    viewpoints = {name: _load(vp[name]) for name in VIEWPOINT_FIELDS}
+    desc = _load(group["kp_desc"])
+    if dequantize and attrs["descriptor_dtype"] == "int8":
+        desc = (desc.astype(np.float32) * np.float32(attrs["descriptor_scale"])).astype(np.float16)
+    gr = group["graph"]
+    graph = TileGraph(
+        node_id=_load(gr["node_id"]),
+        node_xy=_load(gr["node_xy"]),
+        edges=_load(gr["edges"]),
+        edge_length=_load(gr["edge_length"]),
+    )
+    return TileData(
+        tile_id=attrs["tile_id"],
+        epsg=int(attrs["epsg"]),
+        origin=(float(attrs["origin"][0]), float(attrs["origin"][1])),
+        size_m=float(attrs["size_m"]),
+        viewpoints=viewpoints,
+        global_desc=_load(group["global"]),
+        kp_offsets=_load(group["kp_offsets"]),
+        kp_xy=_load(group["kp_xy"]),
+        kp_desc=desc,
+        kp_xyz=_load(group["kp_xyz"]),
+        kp_conf=_load(group["kp_conf"]),
+        graph=graph,
+        attrs=attrs,
+    )
+
+
+def read_tile_header(source: Path | bytes) -> dict[str, Any]:
+    """The tile's attributes only (reads the root metadata member, no array data)."""
+    if isinstance(source, bytes | bytearray):
+        zf = zipfile.ZipFile(io.BytesIO(source))
+    else:
+        path = Path(source)
+        if not path.is_file():
+            raise InputError(f"tile file not found: {path}")
+        zf = zipfile.ZipFile(path)
+    with zf:
+        try:
+            meta = json.loads(zf.read("zarr.json"))
+        except KeyError:
+            raise InputError("not a tile: no zarr.json at the root of the zip") from None
+    attrs = meta.get("attributes", {})
+    _check_version(attrs)
+    return attrs
+
+
+def _open_group(source: Path | bytes) -> zarr.Group:
+    if isinstance(source, bytes | bytearray):
+        try:
+            zf = zipfile.ZipFile(io.BytesIO(source))
+        except zipfile.BadZipFile:
+            raise InputError("not a tile: the bytes are not a zip file") from None
+        with zf:
+            members = {n: cpu.Buffer.from_bytes(zf.read(n)) for n in zf.namelist()}
+        store = MemoryStore(members, read_only=True)
+    else:
+        path = Path(source)
+        if not path.is_file():
+            raise InputError(f"tile file not found: {path}")
+        if not zipfile.is_zipfile(path):
+            raise InputError(f"not a tile: {path} is not a zip file")
+        store = ZipStore(path, mode="r")
+    return zarr.open_group(store, mode="r", zarr_format=3)
+
+
+def _checked_attrs(group: zarr.Group) -> dict[str, Any]:
+    attrs = dict(group.attrs)
+    _check_version(attrs)
+    return attrs
+
+
+def _check_version(attrs: dict[str, Any]) -> None:
+    version = attrs.get("schema_version")
+    if version != SCHEMA_VERSION:
+        tid = attrs.get("tile_id", "?")
+        raise InputError(f"tile {tid}: unknown schema_version {version} (this reader supports {SCHEMA_VERSION})")
+
+
+def _load(arr: zarr.Array) -> np.ndarray:
+    data = arr[...]
+    if data.dtype.kind == "T":  # numpy StringDType from zarr's variable-length strings
+        return np.array(data.tolist(), dtype=str)
+    return np.asarray(data)
+
+
+def _check_shapes(tile: TileData) -> None:
+    v = tile.n_viewpoints
+    n = len(tile.kp_xy)
+    if tile.kp_offsets[0] != 0 or tile.kp_offsets[-1] != n or np.any(np.diff(tile.kp_offsets) < 0):
+        raise InputError(f"tile {tile.tile_id}: kp_offsets is not a CSR index over {n} keypoints")
+    for name in ("kp_desc", "kp_xyz", "kp_conf"):
+        if len(getattr(tile, name)) != n:
+            raise InputError(f"tile {tile.tile_id}: {name} has {len(getattr(tile, name))} rows, kp_xy has {n}")
+    if len(tile.global_desc) != v:
+        raise InputError(f"tile {tile.tile_id}: global has {len(tile.global_desc)} rows for {v} viewpoints")
+    for name in VIEWPOINT_FIELDS:
+        if name not in tile.viewpoints or len(tile.viewpoints[name]) != v:
+            raise InputError(f"tile {tile.tile_id}: viewpoint field '{name}' missing or not {v} long")
+
+
+def _encode_descriptors(desc: np.ndarray, dtype: str) -> tuple[np.ndarray, float]:
+    if dtype == "float16":
+        return np.asarray(desc, dtype=np.float16), 1.0
+    d = np.asarray(desc, dtype=np.float32)
+    peak = float(np.abs(d).max()) if d.size else 0.0
+    scale = peak / 127.0 if peak > 0 else 1.0
+    return np.clip(np.round(d / scale), -127, 127).astype(np.int8), scale
+
+
+def _structural_attrs(tile: TileData, desc: np.ndarray, dtype: str, scale: float) -> dict[str, Any]:
+    attrs = dict(tile.attrs)
+    attrs.update(
+        schema_version=SCHEMA_VERSION,
+        tile_id=tile.tile_id,
+        epsg=int(tile.epsg),
+        origin=[float(tile.origin[0]), float(tile.origin[1])],
+        size_m=float(tile.size_m),
+        global_dim=int(tile.global_desc.shape[1]) if tile.global_desc.ndim == 2 else 0,
+        local_dim=int(desc.shape[1]) if desc.ndim == 2 else 0,
+        descriptor_dtype=dtype,
+        descriptor_scale=scale,
+        global_dtype="float16",
+    )
+    attrs.setdefault("counts", {})
+    attrs["counts"] = {**attrs["counts"], "viewpoints": tile.n_viewpoints, "keypoints": int(len(tile.kp_xy))}
+    return json.loads(json.dumps(attrs))  # fail early (here) on attributes that are not JSON
+
+
+def _write_group(store: ZipStore, tile: TileData, desc: np.ndarray, attrs: dict[str, Any]) -> None:
+    group = zarr.create_group(store, zarr_format=3, attributes=attrs)
+    vp = group.create_group("viewpoints")
+    for name, kind in VIEWPOINT_FIELDS.items():
+        values = np.asarray(tile.viewpoints[name])
+        _put(vp, name, values.astype(str) if kind == "U" else values.astype(kind))
+    _put(group, "global", np.asarray(tile.global_desc, dtype=np.float16))
+    _put(group, "kp_offsets", np.asarray(tile.kp_offsets, dtype=np.int64))
+    _put(group, "kp_xy", np.asarray(tile.kp_xy, dtype=np.float32))
+    _put(group, "kp_desc", desc)
+    _put(group, "kp_xyz", np.asarray(tile.kp_xyz, dtype=np.float32))
+    _put(group, "kp_conf", np.asarray(tile.kp_conf, dtype=np.float32))
+    gr = group.create_group("graph")
+    g = tile.graph
+    _put(gr, "node_id", np.asarray(g.node_id).astype(str))
+    _put(gr, "node_xy", np.asarray(g.node_xy, dtype=np.float64))
+    _put(gr, "edges", np.asarray(g.edges, dtype=np.int32).reshape(-1, 2))
+    _put(gr, "edge_length", np.asarray(g.edge_length, dtype=np.float32))
+
+
+def _put(group: zarr.Group, name: str, values: np.ndarray) -> None:
+    """One array, chunked by rows and stored as one shard; strings use zarr's variable-length type."""
+    rows = max(1, min(len(values), KEYPOINT_CHUNK_ROWS))
+    chunks = (rows, *values.shape[1:]) if values.ndim > 1 else (rows,)
+    chunks = tuple(max(1, c) for c in chunks)
+    if values.dtype.kind == "U":
+        arr = group.create_array(name, shape=values.shape, dtype=str, chunks=chunks)
+    else:
+        n_chunks = -(-len(values) // rows) if len(values) else 1
+        shards = (n_chunks * rows, *chunks[1:])
+        shuffle = _NUMERIC_SHUFFLE.get(values.dtype.itemsize, "shuffle")
+        codec = BloscCodec(cname="zstd", clevel=5, shuffle=shuffle)
+        arr = group.create_array(
+            name, shape=values.shape, dtype=values.dtype, chunks=chunks, shards=shards, compressors=codec
+        )
+    if values.size:
+        arr[...] = values
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

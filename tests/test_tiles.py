@@ -1,0 +1,224 @@
+"""Tile store: exact round trip, bytes source, cheap header, schema refusal, quantisation, atomic writes."""
+
+from __future__ import annotations
+
+import io
+import json
+import subprocess
+import sys
+import zipfile
+
+import numpy as np
+import pytest
+
+from spotter.errors import InputError
+from spotter.tiles.schema import VIEWPOINT_FIELDS, TileData, TileGraph
+from spotter.tiles.store import read_tile, read_tile_header, tile_filename, write_tile
+
+
+def make_tile(n_vp: int = 3, per_vp: tuple[int, ...] = (5, 0, 7), dim: int = 64, seed: int = 0) -> TileData:
+    rng = np.random.default_rng(seed)
+    n = sum(per_vp)
+    desc = rng.normal(size=(n, dim)).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    glob = rng.normal(size=(n_vp, 32)).astype(np.float32)
+    glob /= np.linalg.norm(glob, axis=1, keepdims=True)
+    vps = {
+        "id": np.array([f"s{i}_h{90 * i:03d}" for i in range(n_vp)]),
+        "sample_id": np.array([f"s{i}" for i in range(n_vp)]),
+        "easting": 385000.0 + rng.uniform(0, 250, n_vp),
+        "northing": 6672000.0 + rng.uniform(0, 250, n_vp),
+        "up": np.full(n_vp, 2.5, np.float32),
+        "heading": rng.uniform(0, 360, n_vp).astype(np.float32),
+        "pitch": np.full(n_vp, 10.0, np.float32),
+        "fov": np.full(n_vp, 90.0, np.float32),
+        "width": np.full(n_vp, 640, np.int32),
+        "height": np.full(n_vp, 480, np.int32),
+        "pano_id": np.array(["pano-ä", "", "p3"][:n_vp]),
+        "capture_date": np.array(["2024-05", "", "2023-11"][:n_vp]),
+        "is_intersection": np.array([True, False, True][:n_vp]),
+    }
+    graph = TileGraph(
+        node_id=np.array(["n1", "n2", "n3"]),
+        node_xy=np.array([[385001.25, 6672001.5], [385100.0, 6672000.0], [385100.0, 6672100.0]]),
+        edges=np.array([[0, 1], [1, 2]], np.int32),
+        edge_length=np.array([98.75, 100.0], np.float32),
+    )
+    return TileData(
+        tile_id="32635_1540_26688_250",
+        epsg=32635,
+        origin=(385000.0, 6672000.0),
+        size_m=250.0,
+        viewpoints=vps,
+        global_desc=glob.astype(np.float16),
+        kp_offsets=np.concatenate([[0], np.cumsum(per_vp)]).astype(np.int64),
+        kp_xy=rng.uniform(0, 640, (n, 2)).astype(np.float32),
+        kp_desc=desc.astype(np.float16),
+        kp_xyz=rng.uniform(-10, 260, (n, 3)).astype(np.float32),
+        kp_conf=rng.uniform(0, 1, n).astype(np.float32),
+        graph=graph,
+        attrs={"config_hash": "0123456789abcdef", "codebook_id": "cb1", "source": {"imagery": "sim"}},
+    )
+
+
+def assert_same_tile(a: TileData, b: TileData) -> None:
+    assert (a.tile_id, a.epsg, a.origin, a.size_m) == (b.tile_id, b.epsg, b.origin, b.size_m)
+    for name in VIEWPOINT_FIELDS:
+        np.testing.assert_array_equal(a.viewpoints[name], b.viewpoints[name])
+    for name in ("global_desc", "kp_offsets", "kp_xy", "kp_desc", "kp_xyz", "kp_conf"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype, name
+        np.testing.assert_array_equal(x, y)
+    for name in ("node_id", "node_xy", "edges", "edge_length"):
+        np.testing.assert_array_equal(getattr(a.graph, name), getattr(b.graph, name))
+
+
+def test_round_trip_is_exact(tmp_path):
+    tile = make_tile()
+    digest = write_tile(tile, tmp_path)
+    path = tmp_path / tile_filename(tile.tile_id)
+    assert path.name == "32635_1540_26688_250.zarr.zip"
+    import hashlib
+
+    assert digest == hashlib.sha256(path.read_bytes()).hexdigest()
+    back = read_tile(path)
+    assert_same_tile(tile, back)
+    assert back.viewpoints["easting"].dtype == np.float64
+    assert back.viewpoints["pano_id"][0] == "pano-ä"
+    assert back.attrs["config_hash"] == "0123456789abcdef"
+    assert back.attrs["source"] == {"imagery": "sim"}
+    assert back.attrs["counts"] == {"viewpoints": 3, "keypoints": 12}
+    assert back.attrs["local_dim"] == 64 and back.attrs["global_dim"] == 32
+    np.testing.assert_array_equal(back.world_xyz(2)[:, 0], tile.kp_xyz[5:12, 0].astype(np.float64) + 385000.0)
+    # the same bytes, read without touching the disk (a bundle member)
+    assert_same_tile(tile, read_tile(path.read_bytes()))
+
+
+def test_every_array_is_one_zip_member(tmp_path):
+    tile = make_tile()
+    write_tile(tile, tmp_path)
+    names = zipfile.ZipFile(tmp_path / tile_filename(tile.tile_id)).namelist()
+    data = [n for n in names if not n.endswith("zarr.json")]
+    assert "kp_desc/c/0/0" in data and "kp_xyz/c/0/0" in data
+    assert not any(n.startswith("kp_desc/c/1") for n in names)
+
+
+def test_header_reads_only_attributes(tmp_path):
+    tile = make_tile()
+    write_tile(tile, tmp_path)
+    path = tmp_path / tile_filename(tile.tile_id)
+    # a zip holding only the root metadata still gives the header: no array data is read
+    src = zipfile.ZipFile(path)
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as out:
+        out.writestr("zarr.json", src.read("zarr.json"))
+    head = read_tile_header(buf.getvalue())
+    assert head["tile_id"] == tile.tile_id and head["schema_version"] == 1
+    assert read_tile_header(path) == head
+
+
+def _with_schema_version(path, version: int) -> bytes:
+    src = zipfile.ZipFile(path)
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as out:
+        for name in src.namelist():
+            data = src.read(name)
+            if name == "zarr.json":
+                meta = json.loads(data)
+                meta["attributes"]["schema_version"] = version
+                data = json.dumps(meta).encode()
+            out.writestr(name, data)
+    return buf.getvalue()
+
+
+def test_unknown_schema_version_is_refused(tmp_path):
+    tile = make_tile()
+    write_tile(tile, tmp_path)
+    blob = _with_schema_version(tmp_path / tile_filename(tile.tile_id), 7)
+    msg = "tile 32635_1540_26688_250: unknown schema_version 7 (this reader supports 1)"
+    with pytest.raises(InputError) as e1:
+        read_tile(blob)
+    assert str(e1.value) == msg
+    with pytest.raises(InputError) as e2:
+        read_tile_header(blob)
+    assert str(e2.value) == msg
+
+
+def test_int8_descriptors_quantise_within_half_a_step(tmp_path):
+    tile = make_tile(per_vp=(300, 200, 100))
+    f16 = tmp_path / "a.zarr.zip"
+    q8 = tmp_path / "b.zarr.zip"
+    write_tile(tile, f16)
+    write_tile(tile, q8, descriptor_dtype="int8")
+    head = read_tile_header(q8)
+    scale = head["descriptor_scale"]
+    assert head["descriptor_dtype"] == "int8"
+    assert scale == pytest.approx(float(np.abs(tile.kp_desc.astype(np.float32)).max()) / 127.0)
+    raw = read_tile(q8, dequantize=False).kp_desc
+    assert raw.dtype == np.int8 and np.abs(raw).max() == 127
+    back = read_tile(q8)
+    assert back.kp_desc.dtype == np.float16
+    err = np.abs(back.kp_desc.astype(np.float32) - tile.kp_desc.astype(np.float32)).max()
+    assert err <= scale / 2 + 1e-3
+
+    def desc_bytes(path):
+        return zipfile.ZipFile(path).getinfo("kp_desc/c/0/0").file_size
+
+    assert desc_bytes(q8) < 0.55 * desc_bytes(f16)
+
+
+def test_failed_write_leaves_nothing(tmp_path):
+    tile = make_tile()
+    tile.attrs["bad"] = object()
+    with pytest.raises(TypeError):
+        write_tile(tile, tmp_path)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_bad_csr_and_dtype_are_input_errors(tmp_path):
+    tile = make_tile()
+    tile.kp_offsets = tile.kp_offsets.copy()
+    tile.kp_offsets[-1] = 99
+    with pytest.raises(InputError, match="kp_offsets is not a CSR index over 12 keypoints"):
+        write_tile(tile, tmp_path)
+    with pytest.raises(InputError, match="descriptor dtype must be one of float16, int8, got 'int4'"):
+        write_tile(make_tile(), tmp_path, descriptor_dtype="int4")
+    with pytest.raises(InputError, match="tile file not found"):
+        read_tile(tmp_path / "missing.zarr.zip")
+
+
+CRASH_SCRIPT = """
+import os, sys
+import zarr.core.group as G
+from tests.test_tiles import make_tile
+from spotter.tiles.store import write_tile
+calls = []
+original = G.Group.create_array
+def crash(self, *a, **k):
+    calls.append(1)
+    if len(calls) == 8:
+        os._exit(3)  # the process dies mid-write: no cleanup, no finally
+    return original(self, *a, **k)
+G.Group.create_array = crash
+write_tile(make_tile(), sys.argv[1])
+"""
+
+
+def test_crash_mid_write_leaves_no_visible_tile(tmp_path):
+    import pathlib
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, "-c", CRASH_SCRIPT, str(tmp_path)], cwd=root, capture_output=True)
+    assert proc.returncode == 3, proc.stderr.decode()
+    assert not list(tmp_path.glob("*.zarr.zip"))
+    leftovers = [p.name for p in tmp_path.iterdir()]
+    assert leftovers and all(n.startswith(".") and n.endswith(".tmp") for n in leftovers)
+
+
+def test_store_imports_no_orchestration():
+    code = (
+        "import sys, spotter.tiles.store\n"
+        "print(sorted(m for m in ('prefect', 'dask', 'osmnx', 'geopandas') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
