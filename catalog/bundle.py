@@ -1,0 +1,126 @@
+"""Write device bundles from a catalog: select tiles by area (and since a version), pack, sign, replace.
+
+The format is read by `spotter.tiles.bundle.BundleSource`; the manifest lists every member's sha256 and size,
+and the ed25519 signature (when a key is given) covers the exact manifest bytes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import shapely
+
+from catalog.folder import Catalog, utc_now
+from catalog.geoparquet import records_to_table
+from catalog.records import TileRecord
+from catalog.signing import load_private_key
+from spotter.errors import InputError
+from spotter.geo import Projector, TileKey
+from spotter.tiles.bundle import (
+    BUNDLE_FORMAT,
+    BUNDLE_FORMAT_VERSION,
+    MANIFEST,
+    SIGNATURE,
+    codebook_member,
+    tile_member,
+)
+
+
+def select_bbox(records: list[TileRecord], bbox: tuple[float, float, float, float]) -> list[TileRecord]:
+    """Tiles whose WGS84 polygon intersects a W,S,E,N box."""
+    box = shapely.box(*bbox)
+    return [r for r in records if shapely.from_wkb(r.geometry).intersects(box)]
+
+
+def select_around(records: list[TileRecord], lat: float, lon: float, radius_m: float) -> list[TileRecord]:
+    """Tiles whose square comes within `radius_m` of a point (measured in each tile's UTM zone)."""
+    if radius_m <= 0:
+        raise InputError(f"radius must be positive, got {radius_m}")
+    out = []
+    for rec in records:
+        key = TileKey.parse(rec.tile_id)
+        e, n = Projector(key.epsg).to_utm(lat, lon)
+        if shapely.box(*key.bounds).distance(shapely.Point(float(e), float(n))) <= radius_m:
+            out.append(rec)
+    return out
+
+
+def _backends(cat: Catalog, regions: set[str]) -> dict[str, list[str]]:
+    local, glob = set(), set()
+    for name in regions:
+        cfg = cat.info()["regions"].get(name, {}).get("config", {})
+        local.add(cfg.get("features", {}).get("backend", ""))
+        glob.add(cfg.get("global_desc", {}).get("backend", ""))
+    return {"local": sorted(local - {""}), "global": sorted(glob - {""})}
+
+
+def write_bundle(
+    cat: Catalog,
+    records: list[TileRecord],
+    out: Path,
+    since: int | None = None,
+    sign_key: Path | None = None,
+) -> dict[str, Any]:
+    """Pack `records` (filtered to those published after `since`) into the bundle `out`; returns the manifest."""
+    if since is not None:
+        records = [r for r in records if r.version > since]
+    if not records:
+        raise InputError("no tiles to bundle in that area" + (f" since version {since}" if since else ""))
+    key = load_private_key(sign_key) if sign_key else None
+    members: dict[str, bytes] = {}
+    for rec in records:
+        data = cat.tile_path(rec.tile_id).read_bytes()
+        if hashlib.sha256(data).hexdigest() != rec.sha256:
+            raise InputError(f"tile {rec.tile_id} in the catalog does not match its checksum; not bundled")
+        members[tile_member(rec.tile_id)] = data
+    codebooks = sorted({r.codebook_id for r in records if r.codebook_id})
+    for cb in codebooks:
+        members[codebook_member(cb)] = cat.codebook_path(cb).read_bytes()
+    sink = io.BytesIO()
+    import pyarrow.parquet as pq
+
+    pq.write_table(records_to_table(records), sink)
+    members["catalog.parquet"] = sink.getvalue()
+    epsgs = sorted({r.epsg for r in records})
+    manifest = {
+        "format": BUNDLE_FORMAT,
+        "format_version": BUNDLE_FORMAT_VERSION,
+        "bundle_version": cat.version,
+        "since_version": since,
+        "created_at": utc_now(),
+        "epsg": epsgs[0] if len(epsgs) == 1 else epsgs,
+        "regions": sorted({r.region for r in records}),
+        "backends": _backends(cat, {r.region for r in records}),
+        "codebook_id": codebooks[0] if len(codebooks) == 1 else codebooks,
+        "schema_versions": sorted({r.schema_version for r in records}),
+        "tiles": {
+            r.tile_id: {"file": tile_member(r.tile_id), "schema_version": r.schema_version, "version": r.version}
+            for r in records
+        },
+        "files": {
+            name: {"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)}
+            for name, data in sorted(members.items())
+        },
+    }
+    manifest_bytes = json.dumps(manifest, indent=1, sort_keys=True).encode()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    try:
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as zf:
+            zf.writestr(MANIFEST, manifest_bytes)
+            if key is not None:
+                zf.writestr(SIGNATURE, key.sign(manifest_bytes))
+            for name, data in sorted(members.items()):
+                zf.writestr(name, data)
+        os.replace(tmp, out)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return manifest

@@ -1,0 +1,37 @@
+"""ed25519 keys for signing bundles (`cryptography`): generate a PEM keypair, load a private key, sign."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from cryptography.hazmat.primitives import serialization
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+from spotter.errors import InputError
+
+
+def generate_keypair(private_path: Path, public_path: Path) -> None:
+    """Write a new ed25519 private key (PEM, PKCS8, unencrypted, mode 0600) and its public key (PEM)."""
+    key = Ed25519PrivateKey.generate()
+    private_pem = key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
+    public_pem = key.public_key().public_bytes(
+        serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo
+    )
+    private_path.touch(mode=0o600)
+    private_path.write_bytes(private_pem)
+    public_path.write_bytes(public_pem)
+
+
+def load_private_key(path: Path) -> Ed25519PrivateKey:
+    """An ed25519 private key from a PEM file; anything else is bad input."""
+    if not Path(path).is_file():
+        raise InputError(f"signing key not found: {path}")
+    try:
+        key = serialization.load_pem_private_key(Path(path).read_bytes(), password=None)
+    except (ValueError, TypeError) as exc:
+        raise InputError(f"signing key {path} is not an unencrypted PEM private key: {exc}") from None
+    if not isinstance(key, Ed25519PrivateKey):
+        raise InputError(f"signing key {path} is not an ed25519 key")
+    return key

@@ -1,0 +1,63 @@
+"""Which tiles need a rebuild, and why: age, other config or codebook, OSM changed, newer imagery."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from datetime import datetime, timedelta
+
+from catalog.records import TileRecord
+
+
+@dataclass(frozen=True)
+class RegionExpectation:
+    """What a current tile of a region is built with: config hash, codebook, OSM source checksum."""
+
+    config_hash: str
+    codebook_id: str
+    osm_sha256: str
+
+
+@dataclass
+class StaleTile:
+    """A tile a refresh would rebuild, with every reason that applies."""
+
+    tile_id: str
+    region: str
+    reasons: list[str] = field(default_factory=list)
+
+
+def find_stale(
+    records: list[TileRecord],
+    expected: dict[str, RegionExpectation],
+    now: datetime,
+    max_age_days: float | None = None,
+    newer_imagery: dict[str, str] | None = None,
+) -> list[StaleTile]:
+    """Stale tiles among `records`.
+
+    `expected` maps region -> what its tiles should be built with (a region missing there is not judged on
+    config/codebook/OSM); `newer_imagery` maps tile id -> the latest capture date the provider has for that
+    tile's viewpoints (ISO dates compare as strings).
+    """
+    newer_imagery = newer_imagery or {}
+    out = []
+    for rec in records:
+        reasons = []
+        if max_age_days is not None:
+            age = now - datetime.fromisoformat(rec.built_at)
+            if age > timedelta(days=max_age_days):
+                reasons.append(f"older than {max_age_days:g} days ({age.days} days)")
+        want = expected.get(rec.region)
+        if want is not None:
+            if rec.config_hash != want.config_hash:
+                reasons.append(f"config {rec.config_hash} != {want.config_hash}")
+            if rec.codebook_id != want.codebook_id:
+                reasons.append(f"codebook {rec.codebook_id} != {want.codebook_id}")
+            if rec.osm_sha256 != want.osm_sha256:
+                reasons.append("OSM source changed")
+        latest = newer_imagery.get(rec.tile_id)
+        if latest and latest > (rec.capture_date_max or ""):
+            reasons.append(f"newer imagery ({latest} > {rec.capture_date_max or 'none'})")
+        if reasons:
+            out.append(StaleTile(rec.tile_id, rec.region, reasons))
+    return out
