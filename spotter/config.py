@@ -51,6 +51,7 @@ class FeatureConfig:
     query_max_keypoints: int = 1024
     mnn_min_cosine: float = 0.82
     descriptor_dtype: str = "float16"
+    weights_path: str = ""  # user-supplied weights (superpoint; overrides the wheel's for aliked/disk)
 
 
 @dataclass(frozen=True)
@@ -61,6 +62,7 @@ class GlobalConfig:
     clusters: int = 32
     pca_dim: int = 256
     codebook_samples: int = 40000
+    weights_path: str = ""  # user-supplied NetVLAD weights
 
 
 @dataclass(frozen=True)
