@@ -124,6 +124,15 @@ class LocalizerConfig:
     gate_margin_m: float = 22.0
     gate_speed_factor: float = 1.5
     tile_cache_size: int = 9
+    # not numbered in the paper: verification threshold, what counts as "strongly matched" for the early
+    # stop, the neighbour-agreement boost per agreeing candidate, RANSAC confidences, a cold-start pool size
+    homography_reproj_px: float = 8.0
+    homography_confidence: float = 0.999
+    early_stop_inliers: int = 40
+    neighbour_boost: float = 0.25
+    pnp_confidence: float = 0.999
+    max_camera_height_m: float = 10.0
+    cold_start_top_k: int = 20
 
 
 @dataclass(frozen=True)

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import json
+import time
 from pathlib import Path
 
 import typer
 
-from spotter.errors import NotBuiltError
+from spotter.errors import InputError
 
 
 def localize(
@@ -18,7 +20,48 @@ def localize(
     config: Path = typer.Option(None, help="YAML configuration file."),
 ) -> None:
     """Localize every frame of a sequence against a database."""
-    raise NotBuiltError("spotter localize is not built yet")
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from spotter.config import SpotterConfig
+    from spotter.geo import parse_latlon
+    from spotter.localize.engine import MODES
+    from spotter.localize.output import write_all
+    from spotter.localize.run import localize_sequence
+    from spotter.localize.sequence import read_sequence
+
+    if mode not in MODES:
+        raise InputError(f"--mode must be one of {', '.join(MODES)}, got '{mode}'")
+    if out.suffix.lower() != ".csv":
+        raise InputError(f"--out must be a .csv file, got {out}")
+    cfg = SpotterConfig.load(config)
+    start_ll = parse_latlon(start) if start else None
+    n_frames = len(read_sequence(sequence).frames)
+    t0 = time.perf_counter()
+    with Progress(
+        TextColumn("localize {task.fields[mode]}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[fps]:.1f} FPS"),
+        TextColumn("{task.fields[status]}"),
+        TimeElapsedColumn(),
+        transient=True,
+    ) as progress:
+        task = progress.add_task("frames", total=n_frames, mode=mode, fps=0.0, status="")
+        done = [0]
+
+        def on_frame(res) -> None:
+            done[0] += 1
+            fps = done[0] / max(time.perf_counter() - t0, 1e-9)
+            progress.update(task, advance=1, fps=fps, status=res.status)
+
+        results, epsg = localize_sequence(db, sequence, mode, cfg, start_ll, on_frame)
+    paths = write_all(out, results, epsg)
+    ok = sum(r.status == "localized" for r in results)
+    wall = time.perf_counter() - t0
+    print(
+        f"localized {ok}/{len(results)} frames ({len(results) / max(wall, 1e-9):.1f} FPS end to end); "
+        f"wrote {paths['csv']}, {paths['geojson'].name}, {paths['tum'].name}"
+    )
 
 
 def evaluate(
@@ -28,4 +71,27 @@ def evaluate(
     json_out: bool = typer.Option(False, "--json", help="Print JSON."),
 ) -> None:
     """Score a trajectory: APE per frame, mean/median APE, recall at 3/5/10 m, FPS."""
-    raise NotBuiltError("spotter evaluate is not built yet")
+    from spotter.eval.footprints import find_footprints
+    from spotter.eval.metrics import frame_errors, score
+    from spotter.eval.trajectory import read_trajectory
+    from spotter.localize.sequence import read_ground_truth
+
+    rows = read_trajectory(pred)
+    truth = read_ground_truth(gt)
+    scores = score(rows, truth)
+    if plot is not None:
+        from spotter.eval.plot import plot_trajectories
+
+        plot_trajectories(plot, rows, frame_errors(rows, truth), find_footprints(gt, rows[0].epsg))
+    if json_out:
+        print(json.dumps(scores.to_dict()))
+        return
+
+    def fmt(v, unit=""):
+        return "n/a" if v is None else f"{v:.3f}{unit}"
+
+    print(
+        f"frames {scores.frames} (with estimate {scores.frames_with_estimate})  "
+        f"APE mean {fmt(scores.ape_mean, ' m')}  median {fmt(scores.ape_median, ' m')}  "
+        f"R@3 {scores.r3:.3f}  R@5 {scores.r5:.3f}  R@10 {scores.r10:.3f}  FPS {fmt(scores.fps)}"
+    )

@@ -1,0 +1,339 @@
+"""The per-frame online localizer (paper III-B) in both modes: SpotterGPS (`gps`) and GPS-free Spotter (`free`).
+
+Each frame: query features + global descriptor -> candidates (spatial / street-graph region, heading filter,
+top-K cosine) -> matching in similarity order with homography MAGSAC and early stop -> pooled SQPnP ->
+jump gate -> Kalman update. Every frame gets a record with a status; nothing here stops a run.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from spotter.camera import Intrinsics
+from spotter.config import LocalizerConfig
+from spotter.errors import InputError
+from spotter.localize import retrieval, verify
+from spotter.localize.kalman import KalmanFilter2D, OdometryAligner, fallback_process_sigma, measurement_sigma
+from spotter.localize.pose import PnpResult, solve_pnp, unique_correspondences
+from spotter.localize.priors import GpsHeading, GpsMotion, SearchRadius, gate_threshold_free, gate_threshold_gps
+from spotter.localize.streetgraph import StreetGraph
+from spotter.localize.tilestore import TileStore, ViewIndex
+from spotter.vision.features.base import Features, LocalFeatureExtractor, Matcher
+
+MODES = ("gps", "free")
+STATUSES = (
+    "localized",
+    "rejected_by_gate",
+    "no_candidates",
+    "too_few_inliers",
+    "predicted_only",
+    "no_prior",
+    "time_backwards",
+)
+STAGES = ("features", "retrieval", "matching", "pose", "filter")
+
+
+class GlobalDescriber(Protocol):
+    """What the engine needs of a global-descriptor codebook (e.g. VladCodebook)."""
+
+    def describe(self, descriptors: np.ndarray) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class FrameInput:
+    """One frame as the engine sees it: UTM GPS (easting, northing, sigma) and odometry are optional."""
+
+    frame: str
+    t: float
+    image: np.ndarray | None
+    gps: tuple[float, float, float] | None = None
+    odo: tuple[float, float] | None = None
+
+
+@dataclass
+class FrameResult:
+    """The per-frame output record (position is the filtered estimate; pnp_* the raw PnP position)."""
+
+    frame: str
+    t: float
+    easting: float | None
+    northing: float | None
+    heading_deg: float | None
+    status: str
+    inliers: int = 0
+    sigma_r_m: float | None = None
+    pnp_easting: float | None = None
+    pnp_northing: float | None = None
+    candidates: int = 0
+    gps_easting: float | None = None
+    gps_northing: float | None = None
+    ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def ms_total(self) -> float:
+        return float(sum(self.ms.values()))
+
+
+@dataclass
+class _Attempt:
+    status: str
+    pnp: PnpResult | None = None
+    tried: int = 0
+
+
+class Localizer:
+    """Stateful localizer over one sequence; call `process` per frame in time order."""
+
+    def __init__(
+        self,
+        store: TileStore,
+        extractor: LocalFeatureExtractor,
+        matcher: Matcher,
+        describer: GlobalDescriber,
+        intrinsics: Intrinsics,
+        cfg: LocalizerConfig,
+        mode: str,
+        max_keypoints: int = 1024,
+        start: tuple[float, float] | None = None,
+    ) -> None:
+        if mode not in MODES:
+            raise InputError(f"mode must be one of {', '.join(MODES)}, got '{mode}'")
+        self.store, self.extractor, self.matcher, self.describer = store, extractor, matcher, describer
+        self.K, self.cfg, self.mode, self.max_keypoints = intrinsics, cfg, mode, max_keypoints
+        self.radius = SearchRadius(cfg)
+        self.motion_est = GpsHeading(cfg)
+        self.aligner = OdometryAligner(cfg)
+        self.kf: KalmanFilter2D | None = None
+        self.t_prev: float | None = None
+        self.t_success: float | None = None
+        self.heading: float | None = None
+        self._graph: tuple[tuple[str, ...], StreetGraph, np.ndarray] | None = None
+        if start is not None:
+            self.kf = KalmanFilter2D(np.asarray(start, float), cfg.sigma_p0_m)
+
+    # ---- per frame -------------------------------------------------------------------------------------
+    def process(self, fin: FrameInput) -> FrameResult:
+        ms = {s: 0.0 for s in STAGES}
+        gps = fin.gps
+        if self.t_prev is not None and fin.t < self.t_prev:
+            return self._record(fin, "time_backwards", None, 0, None, ms)
+        dt = 0.0 if self.t_prev is None else fin.t - self.t_prev
+        if self.t_success is None:
+            self.t_success = fin.t
+        dt_succ = fin.t - self.t_success
+        self.t_prev = fin.t
+
+        tic = time.perf_counter()
+        if gps is not None:
+            self.motion_est.add(fin.t, gps[0], gps[1], gps[2])
+        motion = self.motion_est.estimate() if self.mode == "gps" else GpsMotion(None, None)
+        if fin.odo is not None:
+            self.aligner.step(*fin.odo)
+        prev = None if self.kf is None else self.kf.x.copy()
+        if self.kf is not None:
+            self._predict(fin, motion, dt, dt_succ)
+        ms["filter"] += _ms(tic)
+
+        tic = time.perf_counter()
+        feats = self._features(fin.image)
+        gdesc = self.describer.describe(feats.descriptors) if len(feats) else None
+        ms["features"] = _ms(tic)
+        if gdesc is None or len(feats) < self.cfg.min_pnp_inliers:
+            self.radius.record(False)
+            return self._record(fin, "predicted_only", None, 0, None, ms)
+
+        prior = self._prior(gps)
+        if prior is None and self.mode == "gps":
+            self.radius.record(False)
+            return self._record(fin, "no_prior", None, 0, None, ms)
+        attempt = self._attempt(feats, gdesc, prior, gps, motion, ms)
+        if attempt.pnp is None:
+            self.radius.record(False)
+            return self._record(fin, attempt.status, None, attempt.tried, None, ms)
+
+        tic = time.perf_counter()
+        pnp = attempt.pnp
+        z = np.array([pnp.easting, pnp.northing])
+        sigma_r = measurement_sigma(self.cfg, pnp.rmse_px, pnp.inliers)
+        ref, tau = self._gate_reference(prev, gps, motion, dt, dt_succ)
+        if ref is not None and float(np.linalg.norm(z - ref)) > tau:
+            self.radius.record(False)
+            ms["filter"] += _ms(tic)
+            return self._record(fin, "rejected_by_gate", pnp, attempt.tried, sigma_r, ms)
+        if self.kf is None:
+            self.kf = KalmanFilter2D(z, self.cfg.sigma_p0_m)
+        else:
+            self.kf.commit(*self.kf.updated(z, sigma_r))
+        if fin.odo is not None:
+            self.aligner.add_fix(z)
+        self.t_success = fin.t
+        self.heading = pnp.heading_deg
+        self.radius.record(True)
+        ms["filter"] += _ms(tic)
+        return self._record(fin, "localized", pnp, attempt.tried, sigma_r, ms)
+
+    # ---- stages ----------------------------------------------------------------------------------------
+    def _features(self, image: np.ndarray | None) -> Features:
+        if image is None or image.size == 0 or int(image.max()) == int(image.min()):
+            z = np.zeros((0, 2), np.float32)
+            return Features(z, np.zeros((0, self.extractor.dim), np.float32), np.zeros(0, np.float32))
+        return self.extractor.extract(image, self.max_keypoints)
+
+    def _predict(self, fin: FrameInput, motion: GpsMotion, dt: float, dt_succ: float) -> None:
+        cfg = self.cfg
+        if self.mode == "gps":
+            sigma_q = cfg.v_max_mps * dt
+            disp = None
+            if motion.heading_deg is not None and motion.speed_mps is not None:
+                v = min(motion.speed_mps, cfg.v_max_mps)
+                h = np.radians(motion.heading_deg)
+                disp = np.array([v * dt * np.sin(h), v * dt * np.cos(h)])
+            self.kf.predict(sigma_q, disp)
+            return
+        disp = None if fin.odo is None else self.aligner.to_world(*fin.odo)
+        if disp is not None:
+            self.kf.predict(cfg.sigma_q_odo_m, disp)
+        else:
+            self.kf.predict(fallback_process_sigma(cfg, dt_succ, dt))
+
+    def _prior(self, gps: tuple[float, float, float] | None) -> tuple[np.ndarray, float | None] | None:
+        """(centre, sigma for the radius) of this frame's search: the GPS fix, else the filter state."""
+        if self.mode == "gps":
+            if gps is not None:
+                return np.array(gps[:2]), gps[2]
+            if self.kf is not None:
+                return self.kf.x.copy(), self.kf.sigma_m
+            return None
+        if self.kf is not None:
+            return self.kf.x.copy(), None
+        return None
+
+    def _gate_reference(
+        self, prev: np.ndarray | None, gps, motion: GpsMotion, dt: float, dt_succ: float
+    ) -> tuple[np.ndarray | None, float]:
+        """Where a new PnP position is compared against, and the jump-gate threshold τ."""
+        if self.mode == "gps":
+            sigma = gps[2] if gps is not None else (self.kf.sigma_m if self.kf is not None else 0.0)
+            tau = gate_threshold_gps(self.cfg, sigma, motion.speed_mps, dt)
+            if prev is not None:
+                return prev, tau
+            return (np.array(gps[:2]) if gps is not None else None), tau
+        return prev, gate_threshold_free(self.cfg, dt_succ)
+
+    def _attempt(self, feats, gdesc, prior, gps, motion: GpsMotion, ms: dict[str, float]) -> _Attempt:
+        tic = time.perf_counter()
+        if prior is None:
+            index, rows, sims = self._cold_start_candidates(gdesc)
+        else:
+            centre, sigma = prior
+            r = self.radius.radius(sigma)
+            index = self.store.index_around(centre[0], centre[1], r + self.cfg.neighbour_radius_m)
+            mask = retrieval.spatial_mask(index, centre, r)
+            if self.mode == "free":
+                mask &= self._street_mask(index, centre, r)
+            else:
+                mask &= retrieval.heading_mask(index, motion.heading_deg, self.cfg.heading_max_dev_deg)
+            rows, sims = retrieval.top_k(index, mask, gdesc, self.cfg.top_k)
+        ms["retrieval"] = _ms(tic)
+        if len(rows) == 0:
+            return _Attempt("no_candidates")
+
+        tic = time.perf_counter()
+        verified = self._match(index, feats, rows, sims)
+        ms["matching"] = _ms(tic)
+        tic = time.perf_counter()
+        xy = index.xy
+        verify.score(self.cfg, verified, xy)
+        pooled = verify.pool(self.cfg, verified, xy)
+        pnp = self._solve(index, feats, pooled) if pooled else None
+        ms["pose"] = _ms(tic)
+        return _Attempt("localized" if pnp else "too_few_inliers", pnp, len(verified))
+
+    def _match(self, index: ViewIndex, feats: Features, rows: np.ndarray, sims: np.ndarray) -> list:
+        cfg = self.cfg
+        qsize = (self.K.width, self.K.height)
+        out = []
+        strong = 0
+        for start in range(0, len(rows), cfg.batch_size):
+            batch = slice(start, start + cfg.batch_size)
+            for row, sim in zip(rows[batch], sims[batch], strict=True):
+                tile, v = index.tiles[index.tile[row]], int(index.local[row])
+                db = self.store.features(tile, v)
+                size = (int(tile.viewpoints["width"][v]), int(tile.viewpoints["height"][v]))
+                res = verify.verify(cfg, self.matcher, feats, qsize, db, size, int(row), float(sim))
+                out.append(res)
+                strong += res.inliers >= cfg.early_stop_inliers
+            if strong >= cfg.early_stop_candidates:
+                break
+        return out
+
+    def _solve(self, index: ViewIndex, feats: Features, pooled: list) -> PnpResult | None:
+        q, xyz, conf = [], [], []
+        for cand in pooled:
+            tile = index.tiles[index.tile[cand.row]]
+            pts = tile.world_xyz(int(index.local[cand.row]))
+            q.append(cand.query_idx)
+            xyz.append(pts[cand.db_idx])
+            conf.append(cand.confidence)
+        qi, X = unique_correspondences(np.concatenate(q), np.concatenate(xyz), np.concatenate(conf))
+        return solve_pnp(self.cfg, self.K, feats.keypoints[qi].astype(np.float64), X)
+
+    def _street_mask(self, index: ViewIndex, centre: np.ndarray, radius: float) -> np.ndarray:
+        key = tuple(t.tile_id for t in index.tiles)
+        if self._graph is None or self._graph[0] != key:
+            graph = StreetGraph.from_tiles(index.tiles)
+            self._graph = (key, graph, graph.nearest_edges(index.xy))
+        _, graph, vp_edge = self._graph
+        if len(graph) == 0:
+            return np.ones(len(index), dtype=bool)
+        reached = np.fromiter(graph.reachable_edges(centre, radius), dtype=np.int64)
+        return np.isin(vp_edge, reached)
+
+    def _cold_start_candidates(self, gdesc: np.ndarray) -> tuple[ViewIndex, np.ndarray, np.ndarray]:
+        """Coarse global retrieval over every tile of the database (streamed through the bounded cache)."""
+        k = self.cfg.cold_start_top_k
+        best: list[tuple[float, str, int]] = []
+        for tid in sorted(self.store.keys):
+            tile = self.store.tile(tid)
+            sim = tile.global_desc.astype(np.float32) @ np.asarray(gdesc, np.float32)
+            for v in np.argsort(-sim)[:k]:
+                best.append((float(sim[v]), tid, int(v)))
+        best = sorted(best, key=lambda b: -b[0])[:k]
+        tiles = sorted({b[1] for b in best})[: self.store.cache_size]
+        index = self.store.index(tiles)
+        pos = {(index.tiles[index.tile[r]].tile_id, int(index.local[r])): r for r in range(len(index))}
+        rows = np.array([pos[(tid, v)] for _, tid, v in best if (tid, v) in pos], dtype=np.int64)
+        sims = np.array([s for s, tid, v in best if (tid, v) in pos], dtype=np.float32)
+        return index, rows, sims
+
+    def _record(self, fin: FrameInput, status: str, pnp: PnpResult | None, tried: int, sigma_r, ms) -> FrameResult:
+        if self.kf is not None:
+            e, n = float(self.kf.x[0]), float(self.kf.x[1])
+        elif fin.gps is not None:
+            e, n = float(fin.gps[0]), float(fin.gps[1])
+        else:
+            e = n = None
+        return FrameResult(
+            frame=fin.frame,
+            t=fin.t,
+            easting=e,
+            northing=n,
+            heading_deg=self.heading,
+            status=status,
+            inliers=pnp.inliers if pnp else 0,
+            sigma_r_m=sigma_r,
+            pnp_easting=pnp.easting if pnp else None,
+            pnp_northing=pnp.northing if pnp else None,
+            candidates=tried,
+            gps_easting=fin.gps[0] if fin.gps else None,
+            gps_northing=fin.gps[1] if fin.gps else None,
+            ms=ms,
+        )
+
+
+def _ms(tic: float) -> float:
+    return (time.perf_counter() - tic) * 1000.0

@@ -1,0 +1,95 @@
+"""The 2D position Kalman filter of the paper (state: easting, northing) and the odometry-to-UTM alignment.
+
+Predict: random walk, GPS-directed, or odometry rotated into UTM by a Procrustes fit (5 PnP–odometry
+pairs spanning 5 m, fitted once, then frozen). Update: a PnP position with σ_r = clip(3·RMSE/√N, 2, 50).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from spotter.config import LocalizerConfig
+
+
+def measurement_sigma(cfg: LocalizerConfig, rmse_px: float, n_inliers: int) -> float:
+    """σ_r in metres from PnP quality: clip(3·RMSE_px / √N_inliers, 2, 50)."""
+    raw = cfg.sigma_r_scale * rmse_px / math.sqrt(max(n_inliers, 1))
+    return float(np.clip(raw, cfg.sigma_r_min_m, cfg.sigma_r_max_m))
+
+
+def fallback_process_sigma(cfg: LocalizerConfig, dt_success: float, dt: float) -> float:
+    """σ_q = v_max·sqrt(Δt_succ·Δt): process noise that grows with the gap since the last success."""
+    return cfg.v_max_mps * math.sqrt(max(dt_success, 0.0) * max(dt, 0.0))
+
+
+class KalmanFilter2D:
+    """Position-only Kalman filter with isotropic process and measurement noise."""
+
+    def __init__(self, position: np.ndarray, sigma_p0_m: float) -> None:
+        self.x = np.asarray(position, dtype=np.float64).copy()
+        self.P = np.eye(2) * sigma_p0_m**2
+
+    def predict(self, sigma_q_m: float, displacement: np.ndarray | None = None) -> None:
+        """ĝ⁻ = ĝ + d (d = 0 for a random walk), P⁻ = P + σ_q² I."""
+        if displacement is not None:
+            self.x = self.x + np.asarray(displacement, dtype=np.float64)
+        self.P = self.P + np.eye(2) * sigma_q_m**2
+
+    def updated(self, z: np.ndarray, sigma_r_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """The posterior (x⁺, P⁺) for measurement z, without committing it (the jump gate decides)."""
+        K = self.P @ np.linalg.inv(self.P + np.eye(2) * sigma_r_m**2)
+        x = self.x + K @ (np.asarray(z, dtype=np.float64) - self.x)
+        P = (np.eye(2) - K) @ self.P
+        return x, P
+
+    def commit(self, x: np.ndarray, P: np.ndarray) -> None:
+        self.x, self.P = x, P
+
+    @property
+    def sigma_m(self) -> float:
+        """1-sigma horizontal uncertainty (root of the mean variance)."""
+        return float(math.sqrt(np.trace(self.P) / 2.0))
+
+
+def procrustes_rotation(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """2x2 rotation R minimising Σ‖(dst_i − d̄) − R (src_i − s̄)‖² (Kabsch via SVD, reflections excluded)."""
+    a = np.asarray(src, float) - np.mean(src, axis=0)
+    b = np.asarray(dst, float) - np.mean(dst, axis=0)
+    U, _, Vt = np.linalg.svd(a.T @ b)
+    d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
+    return Vt.T @ np.diag([1.0, d]) @ U.T
+
+
+class OdometryAligner:
+    """Collects (integrated odometry, PnP position) pairs and fits R_odo once, then keeps it frozen."""
+
+    def __init__(self, cfg: LocalizerConfig) -> None:
+        self.cfg = cfg
+        self.odo_pos = np.zeros(2)
+        self.odo_path_m = 0.0
+        self.pairs: list[tuple[np.ndarray, np.ndarray, float]] = []
+        self.rotation: np.ndarray | None = None
+
+    def step(self, dx: float, dy: float) -> None:
+        """Integrate one odometry displacement (odometry frame)."""
+        self.odo_pos = self.odo_pos + (dx, dy)
+        self.odo_path_m += math.hypot(dx, dy)
+
+    def add_fix(self, position: np.ndarray) -> None:
+        """Pair an accepted PnP position with the odometry position of the same frame; fit when enough."""
+        if self.rotation is not None:
+            return
+        self.pairs.append((self.odo_pos.copy(), np.asarray(position, float).copy(), self.odo_path_m))
+        span = self.pairs[-1][2] - self.pairs[0][2]
+        if len(self.pairs) >= self.cfg.procrustes_pairs and span >= self.cfg.procrustes_min_span_m:
+            src = np.array([p[0] for p in self.pairs])
+            dst = np.array([p[1] for p in self.pairs])
+            self.rotation = procrustes_rotation(src, dst)
+
+    def to_world(self, dx: float, dy: float) -> np.ndarray | None:
+        """R_odo·[dx, dy], or None before the alignment exists."""
+        if self.rotation is None:
+            return None
+        return self.rotation @ np.array([dx, dy], dtype=np.float64)

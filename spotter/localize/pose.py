@@ -1,0 +1,70 @@
+"""Pose from pooled 2D–3D correspondences: SQPnP inside RANSAC (OpenCV), reduced to easting, northing, heading."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from spotter.camera import Intrinsics, heading_from_rotation
+from spotter.config import LocalizerConfig
+
+
+@dataclass(frozen=True)
+class PnpResult:
+    """3-DoF pose (UTM metres, degrees clockwise from north), camera height, and the fit quality."""
+
+    easting: float
+    northing: float
+    up: float
+    heading_deg: float
+    inliers: int
+    rmse_px: float
+    correspondences: int
+
+
+def unique_correspondences(query_idx: np.ndarray, xyz: np.ndarray, conf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Keep one 3D point per query keypoint (the most confident), so pooled views do not double-count it."""
+    order = np.lexsort((-conf, query_idx))
+    q, x = query_idx[order], xyz[order]
+    first = np.ones(len(q), dtype=bool)
+    first[1:] = q[1:] != q[:-1]
+    return q[first], x[first]
+
+
+def solve_pnp(cfg: LocalizerConfig, intrinsics: Intrinsics, pixels: np.ndarray, xyz: np.ndarray) -> PnpResult | None:
+    """cv2.solvePnPRansac with SOLVEPNP_SQPNP; None when too few inliers or an implausible camera."""
+    n = len(pixels)
+    if n < max(cfg.min_pnp_inliers, 6):
+        return None
+    # UTM coordinates are ~1e6: solve in a local frame centred on the points to keep the solver well conditioned
+    centre = xyz.mean(axis=0)
+    centre[2] = 0.0
+    obj = (xyz - centre).astype(np.float64)
+    img = np.ascontiguousarray(pixels, dtype=np.float64)
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(
+        obj,
+        img,
+        intrinsics.K,
+        None,
+        iterationsCount=cfg.pnp_iterations,
+        reprojectionError=cfg.pnp_reproj_px,
+        confidence=cfg.pnp_confidence,
+        flags=cv2.SOLVEPNP_SQPNP,
+    )
+    if not ok or inl is None or len(inl) < cfg.min_pnp_inliers:
+        return None
+    inl = inl.ravel()
+    R, _ = cv2.Rodrigues(rvec)
+    C = -R.T @ tvec.ravel()
+    depth = (obj[inl] - C) @ R[2]
+    if np.mean(depth > 0) < 0.9 or abs(C[2]) > cfg.max_camera_height_m:
+        return None
+    proj, _ = cv2.projectPoints(obj[inl], rvec, tvec, intrinsics.K, None)
+    rmse = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img[inl]) ** 2, axis=1))))
+    e, nn = C[0] + centre[0], C[1] + centre[1]
+    if not (math.isfinite(e) and math.isfinite(nn)):
+        return None
+    return PnpResult(float(e), float(nn), float(C[2]), heading_from_rotation(R), len(inl), rmse, n)

@@ -1,0 +1,94 @@
+"""The search window and sanity checks of the paper's Section III-B: adaptive radius, GPS heading, jump gate."""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from spotter.config import LocalizerConfig
+
+
+class SearchRadius:
+    """r = 15·λ + σ_GPS (GPS mode) or 38·λ (GPS-free); λ shrinks ×0.85 per success, grows ×1.30 per failure."""
+
+    def __init__(self, cfg: LocalizerConfig) -> None:
+        self.cfg = cfg
+        self.scale = cfg.lambda_init
+
+    def radius(self, gps_sigma_m: float | None) -> float:
+        """Radius in metres for this frame; None sigma means GPS-free mode."""
+        if gps_sigma_m is None:
+            return self.cfg.radius_free_m * self.scale
+        return self.cfg.radius_gps_m * self.scale + gps_sigma_m
+
+    def record(self, success: bool) -> None:
+        if success:
+            self.scale = max(self.cfg.lambda_min, self.scale * self.cfg.lambda_success)
+        else:
+            self.scale = min(self.cfg.lambda_max, self.scale * self.cfg.lambda_failure)
+
+
+@dataclass(frozen=True)
+class GpsMotion:
+    """Heading (deg clockwise from north) and speed (m/s) from recent GPS fixes; heading None if untrusted."""
+
+    heading_deg: float | None
+    speed_mps: float | None
+
+
+class GpsHeading:
+    """Walking direction from the GPS displacement over a sliding window (~6 s).
+
+    Velocity is the least-squares slope of position over time in the window. The heading is trusted once the
+    net displacement reaches `heading_min_disp_m` (2 m) and also exceeds twice its standard error under the
+    fixes' sigma, so that noise alone (σ = 30 m GPS jitter) does not pass for motion.
+    """
+
+    def __init__(self, cfg: LocalizerConfig) -> None:
+        self.cfg = cfg
+        self.fixes: deque[tuple[float, float, float, float]] = deque()
+
+    def add(self, t: float, easting: float, northing: float, sigma_m: float) -> None:
+        self.fixes.append((t, easting, northing, sigma_m))
+        while self.fixes and t - self.fixes[0][0] > self.cfg.heading_window_s:
+            self.fixes.popleft()
+
+    def estimate(self) -> GpsMotion:
+        if len(self.fixes) < 2:
+            return GpsMotion(None, None)
+        a = np.asarray(self.fixes, dtype=np.float64)
+        t, xy, sigma = a[:, 0], a[:, 1:3], a[:, 3]
+        tc = t - t.mean()
+        sxx = float(tc @ tc)
+        if sxx <= 0:
+            return GpsMotion(None, None)
+        vel = tc @ (xy - xy.mean(axis=0)) / sxx
+        span = float(t[-1] - t[0])
+        disp = float(np.hypot(*vel)) * span
+        # standard error of the slope per axis is sigma/sqrt(Sxx); the displacement over the span scales with it
+        disp_se = float(np.sqrt(np.mean(sigma**2) / sxx)) * span
+        # the speed is usable when GPS noise moves the window's displacement by less than the trust distance
+        speed = float(np.hypot(*vel)) if disp_se < self.cfg.heading_min_disp_m else None
+        if disp < max(self.cfg.heading_min_disp_m, 2.0 * disp_se):
+            return GpsMotion(None, speed)
+        return GpsMotion(math.degrees(math.atan2(vel[0], vel[1])) % 360.0, speed)
+
+
+def angle_diff_deg(a, b):
+    """Smallest absolute difference between headings, in [0, 180]."""
+    d = (np.asarray(a, float) - np.asarray(b, float) + 180.0) % 360.0 - 180.0
+    return np.abs(d)
+
+
+def gate_threshold_gps(cfg: LocalizerConfig, sigma_gps_m: float, speed_mps: float | None, dt: float) -> float:
+    """τ = σ_GPS + min(1.5·v_GPS, v_max)·Δt + m_PnP; an unknown speed counts as v_max."""
+    v = cfg.v_max_mps if speed_mps is None else min(cfg.gate_speed_factor * speed_mps, cfg.v_max_mps)
+    return sigma_gps_m + v * dt + cfg.gate_margin_m
+
+
+def gate_threshold_free(cfg: LocalizerConfig, dt_success: float) -> float:
+    """τ = v_max·Δt_succ + m_PnP (GPS-free: the time since the last successful localization)."""
+    return cfg.v_max_mps * dt_success + cfg.gate_margin_m

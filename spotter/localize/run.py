@@ -1,0 +1,92 @@
+"""Localize a whole sequence folder against a database: the glue between files, the tile store and the engine."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import cv2
+
+from spotter.config import SpotterConfig
+from spotter.errors import InputError
+from spotter.geo import Projector
+from spotter.localize.engine import FrameInput, FrameResult, GlobalDescriber, Localizer
+from spotter.localize.sequence import Sequence, read_sequence
+from spotter.localize.tilestore import TileStore
+
+
+def load_describer(store: TileStore) -> GlobalDescriber:
+    """The VLAD codebook the database was built with (its id is recorded in the tiles)."""
+    import io
+
+    from spotter.vision.globaldesc import VladCodebook
+
+    return VladCodebook.load(io.BytesIO(store.codebook_bytes()))
+
+
+def build_localizer(
+    store: TileStore, seq: Sequence, mode: str, cfg: SpotterConfig, start: tuple[float, float] | None
+) -> Localizer:
+    """A Localizer with the feature backend and codebook recorded in the database's tiles."""
+    from spotter.vision.features import get_extractor
+    from spotter.vision.matching import get_matcher
+
+    head = store.header()
+    backend = str(head.get("feature_backend") or head.get("features") or cfg.features.backend)
+    extractor = get_extractor(backend)
+    matcher = get_matcher(cfg.features.matcher, features=backend)
+    start_en = None
+    if start is not None:
+        e, n = Projector(store.epsg).to_utm(*start)
+        start_en = (float(e), float(n))
+    return Localizer(
+        store,
+        extractor,
+        matcher,
+        load_describer(store),
+        seq.intrinsics,
+        cfg.localizer,
+        mode,
+        cfg.features.query_max_keypoints,
+        start_en,
+    )
+
+
+def frame_inputs(seq: Sequence, epsg: int) -> Iterator[FrameInput]:
+    """Frames with GPS projected into the database's UTM zone; unreadable images come as None."""
+    proj = Projector(epsg)
+    for f in seq.frames:
+        img = cv2.imread(str(f.image), cv2.IMREAD_COLOR)
+        if img is not None:
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+            if img.shape[:2] != (seq.intrinsics.height, seq.intrinsics.width):
+                img = cv2.resize(img, (seq.intrinsics.width, seq.intrinsics.height), interpolation=cv2.INTER_AREA)
+        gps = None
+        if f.gps is not None:
+            e, n = proj.to_utm(f.gps.lat, f.gps.lon)
+            gps = (float(e), float(n), f.gps.sigma_m)
+        yield FrameInput(f.frame, f.t, img, gps, f.odo)
+
+
+def localize_sequence(
+    db: str | Path,
+    sequence: str | Path,
+    mode: str,
+    cfg: SpotterConfig | None = None,
+    start: tuple[float, float] | None = None,
+    on_frame: Callable[[FrameResult], None] | None = None,
+) -> tuple[list[FrameResult], int]:
+    """Run the localizer over every frame; returns the per-frame records and the database's EPSG."""
+    cfg = cfg or SpotterConfig()
+    seq = read_sequence(sequence)
+    if mode == "gps" and not seq.has_gps:
+        raise InputError(f"{Path(sequence) / 'frames.csv'}: mode gps needs gps_lat/gps_lon/gps_sigma, none given")
+    store = TileStore.open(db, cfg.localizer.tile_cache_size)
+    loc = build_localizer(store, seq, mode, cfg, start)
+    results = []
+    for fin in frame_inputs(seq, store.epsg):
+        res = loc.process(fin)
+        results.append(res)
+        if on_frame is not None:
+            on_frame(res)
+    return results, store.epsg

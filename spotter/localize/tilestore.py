@@ -1,0 +1,174 @@
+"""Tiles for the localizer: opened from a catalog folder or a bundle, loaded lazily around the prior, LRU-bounded.
+
+The store hands the engine stacked arrays (positions, headings, global descriptors) of the viewpoints in the
+tiles around a point, so spatial / heading / cosine filtering is a few vectorised numpy operations.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from spotter.errors import InputError
+from spotter.geo import TileKey
+from spotter.tiles.schema import TileData
+from spotter.tiles.source import TileSource
+from spotter.vision.features.base import Features
+
+
+def open_source(path: str | Path) -> TileSource:
+    """A catalog folder (directory) or a bundle (file), chosen by what the path is."""
+    path = Path(path)
+    if path.is_dir():
+        from spotter.tiles.catalogdir import CatalogDirSource
+
+        return CatalogDirSource(path)
+    if path.is_file():
+        from spotter.tiles.bundle import BundleSource
+
+        return BundleSource(path)
+    raise InputError(f"database not found: {path} (expected a catalog folder or a bundle file)")
+
+
+@dataclass
+class ViewIndex:
+    """Viewpoints of a set of loaded tiles as flat arrays; row i is viewpoint `local[i]` of `tiles[tile[i]]`."""
+
+    tiles: list[TileData]
+    tile: np.ndarray  # [V] int index into tiles
+    local: np.ndarray  # [V] int viewpoint index inside its tile
+    easting: np.ndarray  # [V] float64
+    northing: np.ndarray  # [V] float64
+    heading: np.ndarray  # [V] float32 degrees
+    global_desc: np.ndarray  # [V,D] float32
+
+    def __len__(self) -> int:
+        return len(self.tile)
+
+    @property
+    def xy(self) -> np.ndarray:
+        return np.stack([self.easting, self.northing], axis=1)
+
+    @classmethod
+    def stack(cls, tiles: list[TileData]) -> ViewIndex:
+        if not tiles:
+            e = np.zeros(0)
+            return cls([], np.zeros(0, int), np.zeros(0, int), e, e.copy(), np.zeros(0, np.float32), np.zeros((0, 0)))
+        vp = [t.viewpoints for t in tiles]
+        n = [t.n_viewpoints for t in tiles]
+        return cls(
+            tiles,
+            np.repeat(np.arange(len(tiles)), n),
+            np.concatenate([np.arange(k) for k in n]),
+            np.concatenate([v["easting"] for v in vp]).astype(np.float64),
+            np.concatenate([v["northing"] for v in vp]).astype(np.float64),
+            np.concatenate([v["heading"] for v in vp]).astype(np.float32),
+            np.concatenate([t.global_desc for t in tiles]).astype(np.float32),
+        )
+
+
+class TileStore:
+    """Lazy, bounded access to a TileSource's tiles, keyed by the tile grid encoded in tile ids."""
+
+    def __init__(self, source: TileSource, cache_size: int = 9) -> None:
+        if cache_size < 1:
+            raise InputError(f"tile cache size must be >= 1, got {cache_size}")
+        self.source = source
+        self.cache_size = cache_size
+        self.keys = {tid: TileKey.parse(tid) for tid in source.tile_ids()}
+        if not self.keys:
+            raise InputError("database holds no tiles")
+        epsgs = {k.epsg for k in self.keys.values()}
+        sizes = {k.size_m for k in self.keys.values()}
+        if len(epsgs) != 1 or len(sizes) != 1:
+            raise InputError(f"database mixes tile grids (EPSG {sorted(epsgs)}, sizes {sorted(sizes)})")
+        self.epsg = epsgs.pop()
+        self.size_m = sizes.pop()
+        self._by_index = {(k.i, k.j): tid for tid, k in self.keys.items()}
+        self._tiles: OrderedDict[str, TileData] = OrderedDict()
+        self._features: dict[tuple[str, int], Features] = {}
+        self._index: tuple[tuple[str, ...], ViewIndex] | None = None
+        self.loads = 0
+
+    @classmethod
+    def open(cls, path: str | Path, cache_size: int = 9) -> TileStore:
+        return cls(open_source(path), cache_size)
+
+    def header(self) -> dict[str, Any]:
+        """Attributes of one tile (all tiles of a database share backends and codebook)."""
+        return self.source.tile_header(sorted(self.keys)[0])
+
+    def codebook_bytes(self) -> bytes:
+        head = self.header()
+        cid = head.get("codebook_id")
+        if not cid:
+            raise InputError(f"tile {head.get('tile_id', '?')} records no codebook_id")
+        return self.source.codebook_bytes(str(cid))
+
+    def tile_ids_around(self, easting: float, northing: float, radius_m: float) -> list[str]:
+        """Ids of stored tiles whose square intersects the disc (easting, northing, radius)."""
+        s = self.size_m
+        i0, i1 = math.floor((easting - radius_m) / s), math.floor((easting + radius_m) / s)
+        j0, j1 = math.floor((northing - radius_m) / s), math.floor((northing + radius_m) / s)
+        out = []
+        for i in range(i0, i1 + 1):
+            for j in range(j0, j1 + 1):
+                tid = self._by_index.get((i, j))
+                if tid is None:
+                    continue
+                dx = max(i * s - easting, 0.0, easting - (i + 1) * s)
+                dy = max(j * s - northing, 0.0, northing - (j + 1) * s)
+                if dx * dx + dy * dy <= radius_m * radius_m:
+                    out.append(tid)
+        return sorted(out)
+
+    def tile(self, tile_id: str) -> TileData:
+        """One tile through the LRU cache (evicting the least recently used beyond cache_size)."""
+        if tile_id in self._tiles:
+            self._tiles.move_to_end(tile_id)
+            return self._tiles[tile_id]
+        if tile_id not in self.keys:
+            raise InputError(f"tile {tile_id} is not in the database")
+        data = self.source.read_tile(tile_id)
+        self.loads += 1
+        self._tiles[tile_id] = data
+        while len(self._tiles) > self.cache_size:
+            old, _ = self._tiles.popitem(last=False)
+            self._features = {k: v for k, v in self._features.items() if k[0] != old}
+            if self._index is not None and old in self._index[0]:
+                self._index = None
+        return data
+
+    @property
+    def cached_ids(self) -> list[str]:
+        return list(self._tiles)
+
+    def index(self, tile_ids: list[str]) -> ViewIndex:
+        """Stacked viewpoint arrays of these tiles (re-stacked only when the set changes)."""
+        key = tuple(sorted(tile_ids))[: self.cache_size]
+        tiles = [self.tile(t) for t in key]
+        if self._index is None or self._index[0] != key:
+            self._index = (key, ViewIndex.stack(tiles))
+        return self._index[1]
+
+    def index_around(self, easting: float, northing: float, radius_m: float) -> ViewIndex:
+        return self.index(self.tile_ids_around(easting, northing, radius_m))
+
+    def features(self, tile: TileData, v: int) -> Features:
+        """Keypoints/descriptors (float32) of one viewpoint, cached while its tile is cached."""
+        key = (tile.tile_id, v)
+        f = self._features.get(key)
+        if f is None:
+            sl = tile.keypoint_slice(v)
+            f = Features(
+                tile.kp_xy[sl].astype(np.float32),
+                tile.kp_desc[sl].astype(np.float32),
+                tile.kp_conf[sl].astype(np.float32),
+            )
+            self._features[key] = f
+        return f
