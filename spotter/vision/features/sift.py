@@ -17,7 +17,7 @@ def root_sift(desc: np.ndarray) -> np.ndarray:
 
 
 class SiftExtractor:
-    """cv2.SIFT detector+descriptor; the mask goes to the detector, so the cap is spent inside it."""
+    """cv2.SIFT detector+descriptor; with a mask, every detection inside it competes for the cap."""
 
     name = "sift"
     dim = 128
@@ -29,8 +29,10 @@ class SiftExtractor:
     def extract(self, image: np.ndarray, max_keypoints: int, mask: np.ndarray | None = None) -> Features:
         """RootSIFT features of an RGB uint8 image, at most `max_keypoints`, only inside `mask` when given."""
         check_inputs(image, max_keypoints, mask)
+        # OpenCV applies nfeatures before the mask (a cap of 80 kept 22 points inside a quarter mask), so with a
+        # mask detect everything and let select() rank the points inside it.
         sift = cv2.SIFT_create(
-            nfeatures=int(max_keypoints),
+            nfeatures=0 if mask is not None else int(max_keypoints),
             contrastThreshold=self.contrast_threshold,
             edgeThreshold=self.edge_threshold,
         )
