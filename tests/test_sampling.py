@@ -84,7 +84,8 @@ def test_two_way_carriageways_are_deduplicated():
 def test_ids_do_not_depend_on_edge_direction_or_node_names():
     a = sample_road_graph(_map({("a", "b"): [(0, 0), (50, 20), (130, 20)]}), CFG.sampling)
     b = sample_road_graph(_map({("z", "y"): [(130, 20), (50, 20), (0, 0)]}), CFG.sampling)
-    assert [x.sample_id for x in a] == sorted([x.sample_id for x in b], key=[x.sample_id for x in a].index)
+    assert len(a) == len(b) == 5
+    assert {x.sample_id for x in a} == {x.sample_id for x in b}
     assert {(round(x.easting, 6), round(x.northing, 6)) for x in a} == {
         (round(x.easting, 6), round(x.northing, 6)) for x in b
     }
