@@ -62,6 +62,7 @@ class GlobalConfig:
     clusters: int = 32
     pca_dim: int = 256
     codebook_samples: int = 40000
+    codebook_images: int = 48  # sample crops per region the codebook is trained on
     weights_path: str = ""  # user-supplied NetVLAD weights
 
 
