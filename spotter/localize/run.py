@@ -17,24 +17,31 @@ from spotter.localize.tilestore import TileStore
 
 def load_describer(store: TileStore) -> GlobalDescriber:
     """The VLAD codebook the database was built with (its id is recorded in the tiles)."""
-    import io
+    import tempfile
 
-    from spotter.vision.globaldesc import VladCodebook
+    from spotter.vision.globaldesc.vlad import VladCodebook
 
-    return VladCodebook.load(io.BytesIO(store.codebook_bytes()))
+    # VladCodebook.load reads a path; the bytes come from a catalog or a bundle, so stage them in a temp file
+    with tempfile.TemporaryDirectory(prefix="spotter-codebook-") as tmp:
+        path = Path(tmp) / "codebook.npz"
+        path.write_bytes(store.codebook_bytes())
+        return VladCodebook.load(path)
 
 
 def build_localizer(
     store: TileStore, seq: Sequence, mode: str, cfg: SpotterConfig, start: tuple[float, float] | None
 ) -> Localizer:
     """A Localizer with the feature backend and codebook recorded in the database's tiles."""
-    from spotter.vision.features import get_extractor
-    from spotter.vision.matching import get_matcher
+    import dataclasses
+
+    from spotter.vision.features import extractor_from_config
+    from spotter.vision.matching import matcher_from_config
 
     head = store.header()
-    backend = str(head.get("feature_backend") or head.get("features") or cfg.features.backend)
-    extractor = get_extractor(backend)
-    matcher = get_matcher(cfg.features.matcher, features=backend)
+    backend = str(head.get("feature_backend") or cfg.features.backend)
+    fcfg = dataclasses.replace(cfg.features, backend=backend)
+    extractor = extractor_from_config(fcfg)
+    matcher = matcher_from_config(fcfg)
     start_en = None
     if start is not None:
         e, n = Projector(store.epsg).to_utm(*start)

@@ -1,0 +1,308 @@
+"""The engine on a synthetic database: a street canyon with textured (random-descriptor) facade points.
+
+DB viewpoints and the query cameras see the same 3D points; descriptors carry noise, pixels carry noise and the
+query has outlier features. The real MNN matcher, MAGSAC and SQPnP run; features/global descriptors are given.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from spotter.camera import Camera, Intrinsics, Pose
+from spotter.config import LocalizerConfig
+from spotter.geo import TileKey, tile_id
+from spotter.localize.engine import FrameInput, Localizer
+from spotter.localize.streetgraph import StreetGraph
+from spotter.localize.tilestore import TileStore
+from spotter.tiles.schema import TileData, TileGraph
+from spotter.vision.features.base import Features
+from spotter.vision.matching import MutualNearestNeighbour
+
+EPSG = 32631
+E0, N0 = 431_020.0, 4_581_030.0  # street start, inside tile 1724_18324 (250 m)
+K = Intrinsics.from_fov(640, 360, 90.0)
+DIM = 64
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    return (x / np.linalg.norm(x, axis=-1, keepdims=True)).astype(np.float32)
+
+
+class World:
+    """Two facades along an east-west street (y = ±10 m), 300 m long, and the views that see them."""
+
+    def __init__(self, seed: int = 0) -> None:
+        rng = np.random.default_rng(seed)
+        n = 6000
+        x = rng.uniform(-20, 320, n)
+        side = np.where(rng.random(n) < 0.5, 10.0, -10.0)
+        self.X = np.stack([E0 + x, N0 + side, rng.uniform(0.5, 14, n)], axis=1)
+        self.desc = _unit(rng.normal(size=(n, DIM)))
+        self.rng = rng
+
+    def view(self, C, heading: float, noise_desc: float, noise_px: float, cap: int) -> tuple[Features, np.ndarray]:
+        cam = Camera(K, Pose.from_heading(np.asarray(C, float), heading, 0.0))
+        uv, z = cam.project(self.X)
+        vis = (z > 1) & (z < 60) & (uv[:, 0] >= 0) & (uv[:, 0] < K.width) & (uv[:, 1] >= 0) & (uv[:, 1] < K.height)
+        idx = np.flatnonzero(vis)[:cap]
+        xy = uv[idx] + self.rng.normal(0, noise_px, (len(idx), 2))
+        d = _unit(self.desc[idx] + self.rng.normal(0, noise_desc, (len(idx), DIM)))
+        return Features(xy.astype(np.float32), d, np.ones(len(idx), np.float32)), idx
+
+
+def global_of(f: Features, world: World, idx: np.ndarray) -> np.ndarray:
+    """Test double of a global descriptor: which 20 m stretches of facade the view sees (L2-normalised)."""
+    bins = np.clip(((world.X[idx, 0] - E0 + 20) // 20).astype(int), 0, 16) + 17 * (world.X[idx, 1] > N0)
+    h = np.bincount(bins, minlength=34).astype(np.float32)
+    return h / max(float(np.linalg.norm(h)), 1e-9)
+
+
+def build_tile(world: World) -> TileData:
+    tid = tile_id(EPSG, E0, N0, 250.0)
+    key = TileKey.parse(tid)
+    ox, oy = key.origin
+    vps = {k: [] for k in ("easting", "northing", "heading")}
+    kp_xy, kp_desc, kp_xyz, glob, offsets = [], [], [], [], [0]
+    for s in np.arange(0, 301, 15.0):
+        for h in (0.0, 90.0, 180.0, 270.0):
+            C = (E0 + s, N0, 2.5)
+            f, idx = world.view(C, h, 0.02, 0.3, 2048)
+            vps["easting"].append(C[0])
+            vps["northing"].append(C[1])
+            vps["heading"].append(h)
+            kp_xy.append(f.keypoints)
+            kp_desc.append(f.descriptors.astype(np.float16))
+            kp_xyz.append((world.X[idx] - [ox, oy, 0]).astype(np.float32))
+            glob.append(global_of(f, world, idx) if len(idx) else np.zeros(34, np.float32))
+            offsets.append(offsets[-1] + len(idx))
+    v = len(vps["easting"])
+    viewpoints = {
+        "id": np.array([f"v{i}" for i in range(v)]),
+        "sample_id": np.array([f"s{i // 4}" for i in range(v)]),
+        "easting": np.array(vps["easting"]),
+        "northing": np.array(vps["northing"]),
+        "up": np.full(v, 2.5, np.float32),
+        "heading": np.array(vps["heading"], np.float32),
+        "pitch": np.zeros(v, np.float32),
+        "fov": np.full(v, 90.0, np.float32),
+        "width": np.full(v, K.width, np.int32),
+        "height": np.full(v, K.height, np.int32),
+        "pano_id": np.array([""] * v),
+        "capture_date": np.array([""] * v),
+        "is_intersection": np.zeros(v, bool),
+    }
+    nodes = np.array([[E0 - 20, N0], [E0 + 100, N0], [E0 + 320, N0]])
+    graph = TileGraph(np.array(["a", "b", "c"]), nodes, np.array([[0, 1], [1, 2]], np.int32), np.array([120, 220.0]))
+    return TileData(
+        tid,
+        EPSG,
+        (ox, oy),
+        250.0,
+        viewpoints,
+        np.stack(glob).astype(np.float16),
+        np.array(offsets, np.int64),
+        np.concatenate(kp_xy),
+        np.concatenate(kp_desc),
+        np.concatenate(kp_xyz),
+        np.ones(offsets[-1], np.float32),
+        graph,
+        {"codebook_id": "test", "feature_backend": "synthetic"},
+    )
+
+
+class MemorySource:
+    """An in-memory TileSource (the protocol the catalog folder and bundle readers implement)."""
+
+    def __init__(self, tiles: list[TileData]) -> None:
+        self.tiles = {t.tile_id: t for t in tiles}
+        self.reads = 0
+
+    def tile_ids(self):
+        return sorted(self.tiles)
+
+    def tile_header(self, tid):
+        return dict(self.tiles[tid].attrs, tile_id=tid)
+
+    def read_tile(self, tid):
+        self.reads += 1
+        return self.tiles[tid]
+
+    def codebook_bytes(self, cid):
+        return b""
+
+
+class Replay:
+    """Extractor and describer test doubles: return the precomputed features of the frame whose image is passed."""
+
+    name = "synthetic"
+    dim = DIM
+
+    def __init__(self) -> None:
+        self.by_key: dict[int, tuple[Features, np.ndarray]] = {}
+
+    def add(self, key: int, f: Features, g: np.ndarray) -> np.ndarray:
+        self.by_key[key] = (f, g)
+        img = np.zeros((4, 4, 3), np.uint8)
+        img[0, 0, 0] = key % 256
+        img[0, 1, 0] = key // 256
+        img[3, 3, 2] = 1  # never uniform
+        return img
+
+    def extract(self, image, max_keypoints, mask=None):
+        return self.by_key[int(image[0, 0, 0]) + 256 * int(image[0, 1, 0])][0]
+
+    def describe(self, descriptors):
+        for f, g in self.by_key.values():
+            if f.descriptors is descriptors:
+                return g
+        raise KeyError("unknown descriptors")
+
+
+@pytest.fixture(scope="module")
+def world():
+    return World()
+
+
+@pytest.fixture(scope="module")
+def tile(world):
+    return build_tile(world)
+
+
+def walk(world: World, replay: Replay, n: int, heading: float = 20.0):
+    """Pedestrian at 1.4 m/s along y = +3 m, looking 20° left of north-east... at the north facade."""
+    frames, truth = [], []
+    for k in range(n):
+        t = 0.2 * k
+        C = (E0 + 30 + 1.4 * t, N0 + 3.0, 1.6)
+        f, idx = world.view(C, heading, 0.04, 0.7, 900)
+        # 124 outlier features with random descriptors
+        junk = Features(
+            world.rng.uniform(0, [K.width, K.height], (124, 2)).astype(np.float32),
+            _unit(world.rng.normal(size=(124, DIM))),
+            np.ones(124, np.float32),
+        )
+        f = Features(
+            np.concatenate([f.keypoints, junk.keypoints]),
+            np.concatenate([f.descriptors, junk.descriptors]),
+            np.concatenate([f.scores, junk.scores]),
+        )
+        img = replay.add(k, f, global_of(f, world, idx))
+        frames.append((k, t, img))
+        truth.append(C)
+    return frames, np.array(truth)
+
+
+def make_localizer(tile, replay, mode, start=None, cfg=None):
+    store = TileStore(MemorySource([tile]), cache_size=2)
+    return Localizer(store, replay, MutualNearestNeighbour(0.8), replay, K, cfg or LocalizerConfig(), mode, 1024, start)
+
+
+def test_gps_mode_localizes_a_walk(world, tile):
+    replay = Replay()
+    frames, truth = walk(world, replay, 12)
+    loc = make_localizer(tile, replay, "gps")
+    rng = np.random.default_rng(5)
+    errs = []
+    for (k, t, img), C in zip(frames, truth, strict=True):
+        gps = (C[0] + rng.normal(0, 4), C[1] + rng.normal(0, 4), 5.0)
+        res = loc.process(FrameInput(str(k), t, img, gps))
+        assert res.status == "localized", res
+        assert math.hypot(res.pnp_easting - C[0], res.pnp_northing - C[1]) < 0.5
+        errs.append(math.hypot(res.easting - C[0], res.northing - C[1]))
+        assert 1 <= res.candidates <= LocalizerConfig().top_k
+        assert res.inliers >= 40
+        assert res.sigma_r_m == pytest.approx(2.0)  # sub-pixel RMSE over 40+ inliers clips to the floor
+        assert res.heading_deg == pytest.approx(20.0, abs=1.0)
+    assert max(errs) < 1.0
+    assert loc.radius.scale == 0.5  # 12 successes: λ at its floor
+
+
+def test_gps_mode_statuses_for_frames_that_cannot_localize(world, tile):
+    replay = Replay()
+    frames, truth = walk(world, replay, 3)
+    loc = make_localizer(tile, replay, "gps")
+    k, t, img = frames[0]
+    assert loc.process(FrameInput("0", t, img, None)).status == "no_prior"  # no GPS, no state yet
+    black = np.zeros((360, 640, 3), np.uint8)
+    r = loc.process(FrameInput("1", 0.2, black, (truth[1][0], truth[1][1], 5.0)))
+    assert r.status == "predicted_only"
+    assert (r.easting, r.northing) == (truth[1][0], truth[1][1])  # no state: the GPS fix is the estimate
+    far = loc.process(FrameInput("2", 0.4, frames[2][2], (E0 + 5000, N0, 5.0)))
+    assert far.status == "no_candidates"
+    ok = loc.process(FrameInput("3", 0.6, frames[2][2], (truth[2][0], truth[2][1], 5.0)))
+    assert ok.status == "localized"
+    back = loc.process(FrameInput("4", 0.1, frames[1][2], (truth[1][0], truth[1][1], 5.0)))
+    assert back.status == "time_backwards"
+    assert (back.easting, back.northing) == (ok.easting, ok.northing)
+
+
+def test_gate_rejects_a_gross_jump(world, tile):
+    replay = Replay()
+    frames, truth = walk(world, replay, 4)
+    loc = make_localizer(tile, replay, "gps")
+    for (k, t, img), C in zip(frames[:3], truth[:3], strict=True):
+        assert loc.process(FrameInput(str(k), t, img, (C[0], C[1], 2.0))).status == "localized"
+    # the query that sees the facade 60 m further east, with GPS pointing there: PnP lands ~60 m away
+    f, idx = world.view((E0 + 150, N0 + 3, 1.6), 20.0, 0.04, 0.7, 900)
+    img = replay.add(99, f, global_of(f, world, idx))
+    res = loc.process(FrameInput("x", 0.8, img, (E0 + 150, N0 + 3, 2.0)))
+    assert res.status == "rejected_by_gate"
+    assert res.pnp_easting == pytest.approx(E0 + 150, abs=0.5)
+    assert res.easting == pytest.approx(truth[2][0] + 1.4 * 0.2, abs=1.0)  # state kept (GPS-directed predict)
+
+
+def test_free_mode_from_known_start_follows_the_street(world, tile):
+    replay = Replay()
+    frames, truth = walk(world, replay, 10)
+    loc = make_localizer(tile, replay, "free", start=(truth[0][0] + 8.0, truth[0][1] - 5.0))
+    for (k, t, img), C in zip(frames, truth, strict=True):
+        res = loc.process(FrameInput(str(k), t, img, None, (1.4 * 0.2, 0.0)))
+        assert res.status == "localized"
+        assert math.hypot(res.pnp_easting - C[0], res.pnp_northing - C[1]) < 0.5
+    assert math.hypot(res.easting - truth[-1][0], res.northing - truth[-1][1]) < 1.5
+
+
+def test_free_mode_cold_start_by_global_retrieval(world, tile):
+    replay = Replay()
+    frames, truth = walk(world, replay, 2)
+    loc = make_localizer(tile, replay, "free")
+    res = loc.process(FrameInput("0", 0.0, frames[0][2], None))
+    assert res.status == "localized"
+    assert math.hypot(res.easting - truth[0][0], res.northing - truth[0][1]) < 0.5
+
+
+def test_street_graph_straight_and_junction():
+    import networkx as nx
+
+    g = nx.Graph()
+    pts = {"w": (0, 0), "m": (100, 0), "e": (200, 0), "n": (100, 100), "far": (300, 5)}
+    for k, (x, y) in pts.items():
+        g.add_node(k, x=float(x), y=float(y))
+    for u, v in (("w", "m"), ("m", "e"), ("m", "n"), ("e", "far")):
+        g.add_edge(u, v, length=float(np.hypot(*np.subtract(pts[u], pts[v]))))
+    sg = StreetGraph(g)
+    edge = {frozenset(e): k for k, e in enumerate(sg.edges)}
+    # mid-way on e-far, no junction within 30 m: the street continued straight only (e has degree 2)
+    straight = sg.reachable_edges(np.array([250.0, 2.0]), 60.0)
+    assert straight == {edge[frozenset(("e", "far"))], edge[frozenset(("m", "e"))]}
+    # near the junction m: Dijkstra reaches every edge around it within the radius
+    junction = sg.reachable_edges(np.array([90.0, 0.0]), 30.0)
+    assert junction == {edge[frozenset(p)] for p in (("w", "m"), ("m", "e"), ("m", "n"))}
+
+
+def test_tile_store_lazy_lru_and_index(tile):
+    src = MemorySource([tile])
+    store = TileStore(src, cache_size=1)
+    assert store.epsg == EPSG and store.size_m == 250.0
+    assert store.tile_ids_around(E0, N0, 10.0) == [tile.tile_id]
+    assert store.tile_ids_around(E0 + 2000, N0, 10.0) == []
+    assert src.reads == 0  # nothing loaded until asked
+    idx = store.index_around(E0, N0, 50.0)
+    assert len(idx) == tile.n_viewpoints and src.reads == 1
+    store.index_around(E0 + 10, N0, 50.0)
+    assert src.reads == 1  # cached
+    f = store.features(tile, 3)
+    assert f.descriptors.dtype == np.float32 and len(f) == tile.kp_offsets[4] - tile.kp_offsets[3]

@@ -1,0 +1,199 @@
+"""Each localizer formula against hand-computed values: radius, gate, σ_r, KF step, Procrustes, GPS heading."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from spotter.camera import Camera, Intrinsics, Pose
+from spotter.config import LocalizerConfig
+from spotter.localize.kalman import (
+    KalmanFilter2D,
+    OdometryAligner,
+    fallback_process_sigma,
+    measurement_sigma,
+    procrustes_rotation,
+)
+from spotter.localize.output import heading_quaternion
+from spotter.localize.pose import solve_pnp, unique_correspondences
+from spotter.localize.priors import GpsHeading, SearchRadius, angle_diff_deg, gate_threshold_free, gate_threshold_gps
+
+CFG = LocalizerConfig()
+
+
+def test_radius_starts_at_paper_values():
+    r = SearchRadius(CFG)
+    assert r.radius(gps_sigma_m=5.0) == pytest.approx(15.0 + 5.0)
+    assert r.radius(None) == pytest.approx(38.0)
+
+
+def test_radius_reaches_floor_after_five_successes():
+    r = SearchRadius(CFG)
+    for expected in (0.85, 0.7225, 0.614125, 0.52200625):
+        r.record(True)
+        assert r.scale == pytest.approx(expected)
+    r.record(True)  # 0.85^5 = 0.4437 -> floor 0.5
+    assert r.scale == 0.5
+    assert r.radius(None) == pytest.approx(19.0)
+    assert r.radius(10.0) == pytest.approx(17.5)
+
+
+def test_radius_reaches_ceiling_after_three_failures():
+    r = SearchRadius(CFG)
+    r.record(False)
+    r.record(False)
+    assert r.scale == pytest.approx(1.69)
+    r.record(False)  # 2.197 -> ceiling 2.0
+    assert r.scale == 2.0
+    assert r.radius(None) == pytest.approx(76.0)
+    assert r.radius(30.0) == pytest.approx(60.0)
+
+
+def test_gate_gps_mode():
+    # σ + min(1.5 v, v_max) Δt + 22
+    assert gate_threshold_gps(CFG, 5.0, 1.0, 0.2) == pytest.approx(5.0 + 1.5 * 0.2 + 22.0)
+    assert gate_threshold_gps(CFG, 5.0, 2.0, 0.2) == pytest.approx(5.0 + 2.5 * 0.2 + 22.0)  # capped at v_max
+    assert gate_threshold_gps(CFG, 0.0, None, 1.0) == pytest.approx(2.5 + 22.0)  # unknown speed = v_max
+
+
+def test_gate_free_mode():
+    assert gate_threshold_free(CFG, 4.0) == pytest.approx(2.5 * 4.0 + 22.0)
+    assert gate_threshold_free(CFG, 0.0) == pytest.approx(22.0)
+
+
+def test_sigma_r_formula_and_clipping():
+    assert measurement_sigma(CFG, 10.0, 4) == pytest.approx(15.0)  # 3·10/√4
+    assert measurement_sigma(CFG, 2.0, 100) == pytest.approx(2.0)  # 0.6 -> floor 2
+    assert measurement_sigma(CFG, 100.0, 1) == pytest.approx(50.0)  # 300 -> ceiling 50
+    assert measurement_sigma(CFG, 7.0, 9) == pytest.approx(7.0)
+
+
+def test_fallback_process_noise():
+    assert fallback_process_sigma(CFG, 2.0, 0.2) == pytest.approx(2.5 * math.sqrt(0.4))
+
+
+def test_kalman_predict_update_by_hand():
+    kf = KalmanFilter2D(np.array([100.0, 200.0]), CFG.sigma_p0_m)
+    assert np.allclose(kf.P, 400.0 * np.eye(2))
+    kf.predict(0.5, np.array([1.0, -2.0]))
+    assert np.allclose(kf.x, [101.0, 198.0])
+    assert np.allclose(kf.P, 400.25 * np.eye(2))
+    x, P = kf.updated(np.array([111.0, 188.0]), 5.0)
+    gain = 400.25 / (400.25 + 25.0)
+    assert np.allclose(x, [101.0 + gain * 10.0, 198.0 - gain * 10.0])
+    assert np.allclose(P, (1.0 - gain) * 400.25 * np.eye(2))
+    assert np.allclose(kf.x, [101.0, 198.0])  # not committed yet
+    kf.commit(x, P)
+    assert kf.sigma_m == pytest.approx(math.sqrt((1.0 - gain) * 400.25))
+
+
+def _rot(deg: float) -> np.ndarray:
+    a = math.radians(deg)
+    return np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+
+
+def test_procrustes_recovers_known_rotation():
+    rng = np.random.default_rng(1)
+    src = rng.normal(size=(12, 2)) * 10
+    dst = src @ _rot(37.0).T + np.array([5e5, 4.6e6])
+    R = procrustes_rotation(src, dst)
+    assert np.allclose(R, _rot(37.0), atol=1e-9)
+    # a mirrored target still yields a proper rotation
+    assert np.linalg.det(procrustes_rotation(src, src * [1, -1])) == pytest.approx(1.0)
+
+
+def test_odometry_aligner_fits_after_five_pairs_over_five_metres_then_freezes():
+    al = OdometryAligner(CFG)
+    R_true = _rot(-60.0)
+    world0 = np.array([1000.0, 2000.0])
+    for k in range(6):
+        if k:
+            al.step(1.2, 0.0)  # 1.2 m per step along odometry x
+        al.add_fix(world0 + R_true @ al.odo_pos)
+        if k < 4:
+            assert al.rotation is None  # < 5 pairs
+    assert al.rotation is not None  # 5th pair spans 4.8 m < 5 m, the 6th spans 6.0 m
+    assert np.allclose(al.to_world(1.0, 0.0), R_true @ [1.0, 0.0])
+    frozen = al.rotation.copy()
+    al.step(0.0, 3.0)
+    al.add_fix(world0 + _rot(10.0) @ al.odo_pos)
+    assert np.array_equal(al.rotation, frozen)
+
+
+def test_odometry_aligner_waits_for_span():
+    al = OdometryAligner(CFG)
+    for _ in range(8):
+        al.step(0.5, 0.0)
+        al.add_fix(al.odo_pos.copy())
+    assert al.rotation is None  # 3.5 m of motion between first and last pair
+
+
+def test_gps_heading_walking_east_and_trust():
+    h = GpsHeading(CFG)
+    for k in range(31):  # 6 s at 5 FPS, 1.4 m/s east
+        h.add(k * 0.2, 1.4 * k * 0.2, 0.0, 0.0)
+    m = h.estimate()
+    assert m.heading_deg == pytest.approx(90.0)
+    assert m.speed_mps == pytest.approx(1.4)
+    assert len(h.fixes) == 31
+    h.add(6.4, 1.4 * 6.4, 0.0, 0.0)
+    assert h.fixes[0][0] == pytest.approx(0.4)  # older than 6 s dropped
+
+
+def test_gps_heading_untrusted_below_two_metres_and_under_noise():
+    h = GpsHeading(CFG)
+    for k in range(10):  # 1.8 m north in 1.8 s
+        h.add(k * 0.2, 0.0, 0.2 * k, 0.0)
+    assert h.estimate().heading_deg is None
+    noisy = GpsHeading(CFG)
+    rng = np.random.default_rng(0)
+    for k in range(31):
+        e, n = rng.normal(0, 30.0, size=2)
+        noisy.add(k * 0.2, e, n, 30.0)
+    assert noisy.estimate().heading_deg is None  # 30 m jitter is not 2 m of motion
+    assert noisy.estimate().speed_mps is None
+
+
+def test_angle_difference_wraps():
+    assert angle_diff_deg(350.0, 10.0) == pytest.approx(20.0)
+    assert angle_diff_deg(90.0, 270.0) == pytest.approx(180.0)
+    assert np.allclose(angle_diff_deg(np.array([0.0, 200.0]), 90.0), [90.0, 110.0])
+
+
+def test_tum_quaternion_from_heading():
+    assert heading_quaternion(90.0) == pytest.approx((0.0, 0.0, 0.0, 1.0))  # facing east = yaw 0
+    s = math.sqrt(0.5)
+    assert heading_quaternion(0.0) == pytest.approx((0.0, 0.0, s, s))  # north = yaw +90°
+
+
+def test_sqpnp_recovers_pose_in_utm():
+    K = Intrinsics.from_fov(640, 360, 90.0)
+    C = np.array([431_000.0, 4_581_000.0, 1.6])
+    cam = Camera(K, Pose.from_heading(C, 30.0, 2.0))
+    rng = np.random.default_rng(3)
+    # facade points 15-25 m ahead
+    fwd = np.array([math.sin(math.radians(30)), math.cos(math.radians(30)), 0.0])
+    right = np.array([math.cos(math.radians(30)), -math.sin(math.radians(30)), 0.0])
+    X = C + fwd * rng.uniform(15, 25, (200, 1)) + right * rng.uniform(-10, 10, (200, 1))
+    X[:, 2] = rng.uniform(0, 12, 200)
+    uv, z = cam.project(X)
+    uv = uv + rng.normal(0, 0.5, uv.shape)
+    uv[:40] = rng.uniform(0, 640, (40, 2))  # 20 % outliers
+    res = solve_pnp(CFG, K, uv, X)
+    assert res is not None
+    assert math.hypot(res.easting - C[0], res.northing - C[1]) < 0.3
+    assert abs(res.up - 1.6) < 0.3
+    assert angle_diff_deg(res.heading_deg, 30.0) < 1.0
+    assert 150 <= res.inliers <= 170
+    assert res.rmse_px < 1.0
+
+
+def test_unique_correspondences_keeps_most_confident():
+    q = np.array([3, 1, 3, 2])
+    xyz = np.arange(12, dtype=float).reshape(4, 3)
+    conf = np.array([0.2, 0.5, 0.9, 0.1])
+    qi, X = unique_correspondences(q, xyz, conf)
+    assert qi.tolist() == [1, 2, 3]
+    assert X[2].tolist() == [6.0, 7.0, 8.0]
