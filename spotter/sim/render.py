@@ -1,0 +1,295 @@
+"""Pinhole renderer for a SimCity: RGB, z-depth, instance ids and building mask from any camera pose.
+
+Every surface is a plane, so each wall piece is a homography of its texture (cv2.warpPerspective into the
+piece's bounding box) and 1/z is affine in pixel coordinates on it: depth is analytic per piece and a
+z-buffer composites walls, ground and occluders. Geometry is kept relative to a local origin because
+UTM coordinates are too large for float32 pixels maths.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from spotter.camera import Camera
+from spotter.sim.appearance import NEUTRAL, Appearance
+from spotter.sim.city import SimCity
+from spotter.sim.occluders import Occluder, Quad, occluder_quads
+from spotter.sim.textures import facade_texture, ground_texture
+
+SKY, GROUND = -1, -2
+
+
+@dataclass
+class Render:
+    """A rendered view: RGB uint8, z-depth (m, inf for sky), instance ids, and the building mask."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    instance: np.ndarray
+    mask: np.ndarray
+
+
+@dataclass
+class _Target:
+    """Per-render buffers and camera terms shared by every surface drawn into it."""
+
+    K: np.ndarray
+    R: np.ndarray
+    C: np.ndarray
+    width: int
+    height: int
+    rgb: np.ndarray
+    inv_z: np.ndarray
+    instance: np.ndarray
+    surface: np.ndarray
+
+
+class Renderer:
+    """Renders a SimCity; facade textures are generated lazily and kept in a bounded LRU cache."""
+
+    def __init__(self, city: SimCity, ppm: float = 32.0, piece_m: float = 8.0, near_m: float = 0.1,
+                 far_m: float = 400.0, cache_mb: float = 512.0) -> None:
+        self.city = city
+        self.ppm, self.piece_m, self.near, self.far = ppm, piece_m, near_m, far_m
+        x0, y0, _, _ = city.map.bounds()
+        self.origin = np.array([np.floor(x0 / 100.0) * 100.0, np.floor(y0 / 100.0) * 100.0, 0.0])
+        walls = city.map.walls()
+        self.p0 = walls.p0 - self.origin[:2]
+        self.p1 = walls.p1 - self.origin[:2]
+        self.wall_height = walls.height.astype(float)
+        self.wall_building = walls.building.astype(int)
+        d = self.p1 - self.p0
+        self.wall_len = np.linalg.norm(d, axis=1)
+        self.wall_dir = d / np.maximum(self.wall_len, 1e-9)[:, None]
+        self.wall_normal = np.stack([self.wall_dir[:, 1], -self.wall_dir[:, 0]], 1)  # outward for CCW rings
+        first = np.r_[0, np.flatnonzero(np.diff(self.wall_building)) + 1]
+        starts = np.repeat(first, np.diff(np.r_[first, len(self.wall_building)]))
+        self.wall_key = np.arange(len(self.wall_building)) - starts  # wall index within its building
+        self.party = _party_walls(city, walls.p0, walls.p1, self.wall_normal, self.wall_building)
+        tex, ext, gppm = ground_texture(city.map, self.origin, city.seed)
+        self.ground_levels = [tex, cv2.pyrDown(tex), cv2.pyrDown(cv2.pyrDown(tex))]
+        self.ground_extent, self.ground_ppm = ext, gppm
+        self._cache: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
+        self._cache_bytes, self._cache_limit = 0, int(cache_mb * 2**20)
+        self._occ_cache: dict[Occluder, list[Quad]] = {}
+
+    def wall_texture(self, wall: int, level: int = 0) -> np.ndarray:
+        """RGBA texture of a wall at level of detail `level` (ppm / 2**level pixels per metre), cached (LRU)."""
+        key = (wall, level)
+        tex = self._cache.get(key)
+        if tex is not None:
+            self._cache.move_to_end(key)
+            return tex
+        b = int(self.wall_building[wall])
+        tex = facade_texture(self.city.facades[b], float(self.wall_len[wall]), float(self.wall_height[wall]),
+                             int(self.wall_key[wall]), self.ppm / 2**level, blank=bool(self.party[wall]))
+        self._cache[key] = tex
+        self._cache_bytes += tex.nbytes
+        while self._cache_bytes > self._cache_limit and len(self._cache) > 1:
+            _, old = self._cache.popitem(last=False)
+            self._cache_bytes -= old.nbytes
+        return tex
+
+    def render(self, camera: Camera, appearance: Appearance | None = None, occluders: Sequence[Occluder] = ()) -> Render:
+        """Render one view; `occluders` get instance ids -3 - k in the order given."""
+        app = appearance or NEUTRAL
+        W, H = camera.K.width, camera.K.height
+        R = camera.pose.R
+        C = camera.pose.C - self.origin
+        tgt = _Target(camera.K.K, R, C, W, H, np.empty((H, W, 3), np.uint8), np.zeros((H, W), np.float32),
+                      np.full((H, W), SKY, np.int32), np.full((H, W), -1, np.int32))
+        normals: list[np.ndarray] = []
+        shadow_h: list[float] = []
+        self._draw_ground(tgt, normals, shadow_h)
+        self._draw_walls(tgt, normals, shadow_h, app)
+        for k, occ in enumerate(occluders):
+            quads = self._occ_cache.get(occ)
+            if quads is None:
+                quads = self._occ_cache.setdefault(occ, occluder_quads(occ))
+            for q in quads:
+                n = np.cross(q.down, q.right)
+                n = n / max(np.linalg.norm(n), 1e-9)
+                if np.dot(n, C - (q.top_left - self.origin)) < 0:
+                    n = -n
+                normals.append(n)
+                shadow_h.append(0.0)
+                self._draw_quad(tgt, q.top_left - self.origin, q.right, q.down, q.texture, -3 - k, len(normals) - 1)
+        with np.errstate(divide="ignore"):
+            depth = np.where(tgt.inv_z > 0, 1.0 / tgt.inv_z, np.inf).astype(np.float32)
+        rgb = self._shade(tgt, depth, np.asarray(normals).reshape(-1, 3), np.asarray(shadow_h), app)
+        return Render(app.finish(rgb), depth, tgt.instance, tgt.instance >= 0)
+
+    def _draw_ground(self, tgt: _Target, normals: list, shadow_h: list) -> None:
+        x0, y0, x1, y1 = self.ground_extent
+        normals.append(np.array([0.0, 0.0, 1.0]))
+        shadow_h.append(0.0)
+        # Three distance bands with coarser pyramid levels far away, so the far ground does not alias.
+        f = float(tgt.K[0, 0])
+        bands = [(0.0, 1.5 * f / self.ground_ppm), (1.5 * f / self.ground_ppm, 3.0 * f / self.ground_ppm),
+                 (3.0 * f / self.ground_ppm, self.far)]
+        for level, (zmin, zmax) in enumerate(bands):
+            tex = self.ground_levels[level]
+            self._draw_quad(tgt, np.array([x0, y1, 0.0]), np.array([x1 - x0, 0.0, 0.0]),
+                            np.array([0.0, -(y1 - y0), 0.0]), tex, GROUND, 0, z_range=(zmin, zmax))
+
+    def _draw_walls(self, tgt: _Target, normals: list, shadow_h: list, app: Appearance) -> None:
+        C = tgt.C
+        rel = C[:2] - self.p0
+        facing = (rel * self.wall_normal).sum(1) > 1e-6
+        t = np.clip((rel * self.wall_dir).sum(1), 0, self.wall_len)
+        dist = np.linalg.norm(C[:2] - (self.p0 + self.wall_dir * t[:, None]), axis=1)
+        fwd = tgt.R[2, :2]
+        ahead = np.maximum((self.p0 - C[:2]) @ fwd, (self.p1 - C[:2]) @ fwd) > -1.0
+        order = np.flatnonzero(facing & ahead & (dist < self.far))
+        order = order[np.argsort(dist[order])]  # front to back: later pieces fail the depth test early
+        rng = np.random.default_rng(app.seed)
+        shadow_frac = rng.uniform(0.0, 0.7, len(self.wall_height))
+        f = float(tgt.K[0, 0])
+        for w in order:
+            normals.append(np.array([self.wall_normal[w, 0], self.wall_normal[w, 1], 0.0]))
+            shadow_h.append(float(shadow_frac[w] * self.wall_height[w]) if app.shadow_strength > 0 else 0.0)
+            sid = len(normals) - 1
+            length, height = float(self.wall_len[w]), float(self.wall_height[w])
+            n_pieces = max(1, int(np.ceil(length / self.piece_m)))
+            top0 = np.array([self.p0[w, 0], self.p0[w, 1], height])
+            along = np.array([self.wall_dir[w, 0], self.wall_dir[w, 1], 0.0])
+            for k in range(n_pieces):
+                s0, s1 = length * k / n_pieces, length * (k + 1) / n_pieces
+                mid = top0 + along * (s0 + s1) / 2 - np.array([0, 0, height / 2])
+                z_mid = float((mid - C) @ tgt.R[2])
+                if z_mid < -self.piece_m:
+                    continue
+                level = int(np.clip(np.floor(np.log2(max(self.ppm * max(z_mid, 0.5) / (1.3 * f), 1.0))), 0, 4))
+                tw = max(2, int(round(length * self.ppm / 2**level)))
+                c0 = int(np.floor(s0 / length * tw))
+                c1 = min(tw, int(np.ceil(s1 / length * tw)) + 1)
+                top_left = top0 + along * (length * c0 / tw)
+                right = along * (length * (c1 - c0) / tw)
+
+                def texture(w=int(w), level=level, c0=c0, c1=c1):
+                    return self.wall_texture(w, level)[:, c0:c1]
+
+                self._draw_quad(tgt, top_left, right, np.array([0.0, 0.0, -height]), texture,
+                                int(self.wall_building[w]), sid)
+
+    def _draw_quad(self, tgt: _Target, top_left: np.ndarray, right: np.ndarray, down: np.ndarray,
+                   tex, instance: int, surface: int, z_range: tuple[float, float] | None = None) -> None:
+        """Warp one textured plane rectangle into the target with a per-pixel depth test.
+
+        `tex` is an RGBA array or a callable returning one: it is called only if some pixel of the piece
+        passes the depth test, so hidden walls never have their textures generated.
+        """
+        R, C, K = tgt.R, tgt.C, tgt.K
+        corners = np.array([top_left, top_left + right, top_left + right + down, top_left + down]) - C
+        cam = corners @ R.T
+        near = max(self.near, z_range[0]) if z_range else self.near
+        poly = _clip_near(cam, near)
+        if len(poly) < 3:
+            return
+        if z_range is not None:
+            poly = _clip_far(poly, z_range[1])
+            if len(poly) < 3:
+                return
+        uv = poly[:, :2] / poly[:, 2:3] * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
+        bx0, by0 = np.floor(uv.min(0)).astype(int)
+        bx1, by1 = np.ceil(uv.max(0)).astype(int) + 1
+        bx0, by0, bx1, by1 = max(bx0, 0), max(by0, 0), min(bx1, tgt.width), min(by1, tgt.height)
+        if bx1 <= bx0 or by1 <= by0:
+            return
+        n_world = np.cross(right, down)
+        n_cam = R @ n_world
+        d = float(n_world @ (top_left - C))
+        if abs(d) < 1e-9:
+            return
+        us = (np.arange(bx0, bx1, dtype=np.float32) - K[0, 2]) / K[0, 0]
+        vs = (np.arange(by0, by1, dtype=np.float32) - K[1, 2]) / K[1, 1]
+        inv = (n_cam[0] / d) * us[None, :] + (n_cam[1] / d) * vs[:, None] + np.float32(n_cam[2] / d)
+        zmax = z_range[1] if z_range else self.far
+        buf = tgt.inv_z[by0:by1, bx0:bx1]
+        m = (inv > buf) & (inv <= 1.0 / near) & (inv >= 1.0 / zmax)
+        if not m.any():
+            return
+        if callable(tex):
+            tex = tex()
+        th, tw = tex.shape[:2]
+        # texture pixel centre (a, b) -> plane coords (s, t) in [0, 1] -> camera -> image (bbox offset)
+        T = np.array([[1.0 / tw, 0, 0.5 / tw], [0, 1.0 / th, 0.5 / th], [0, 0, 1.0]])
+        M = K @ R @ np.stack([right, down, top_left - C], axis=1) @ T
+        B = np.array([[1.0, 0, -bx0], [0, 1.0, -by0], [0, 0, 1.0]])
+        patch = cv2.warpPerspective(tex, B @ M, (bx1 - bx0, by1 - by0), flags=cv2.INTER_LINEAR,
+                                    borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0, 0))
+        m &= patch[:, :, 3] > 127
+        if not m.any():
+            return
+        buf[m] = inv[m]
+        tgt.rgb[by0:by1, bx0:bx1][m] = patch[:, :, :3][m]
+        tgt.instance[by0:by1, bx0:bx1][m] = instance
+        tgt.surface[by0:by1, bx0:bx1][m] = surface
+
+    def _shade(self, tgt: _Target, depth: np.ndarray, normals: np.ndarray, shadow_h: np.ndarray,
+               app: Appearance) -> np.ndarray:
+        """Sky gradient, Lambert shading with ambient light, and cast-shadow bands on the lower facades."""
+        H, W = tgt.height, tgt.width
+        K, R = tgt.K, tgt.R
+        us = (np.arange(W, dtype=np.float32) - K[0, 2]) / K[0, 0]
+        vs = (np.arange(H, dtype=np.float32) - K[1, 2]) / K[1, 1]
+        ray_z = R[0, 2] * us[None, :] + R[1, 2] * vs[:, None] + R[2, 2]  # world up-component of each pixel ray
+        ray_n = np.sqrt((R[0, 0] * us[None, :] + R[1, 0] * vs[:, None] + R[2, 0]) ** 2
+                        + (R[0, 1] * us[None, :] + R[1, 1] * vs[:, None] + R[2, 1]) ** 2 + ray_z**2)
+        elev = np.clip(ray_z / ray_n, 0, 1)[:, :, None]
+        top, hor = np.asarray(app.sky_top, np.float32), np.asarray(app.sky_horizon, np.float32)
+        sky = hor + (top - hor) * np.sqrt(elev)
+        out = tgt.rgb.astype(np.float32)
+        surf = tgt.surface
+        hit = surf >= 0
+        if len(normals):
+            lam = np.clip(normals @ app.sun, 0, None)
+            factor = (app.ambient + app.diffuse * lam).astype(np.float32)
+            f = factor[np.maximum(surf, 0)]
+            if app.shadow_strength > 0:
+                height = tgt.C[2] + np.where(np.isfinite(depth), depth, 0) * ray_z
+                shadowed = hit & (height < shadow_h[np.maximum(surf, 0)])
+                lit_only = app.diffuse * lam[np.maximum(surf, 0)] * app.shadow_strength
+                f = np.where(shadowed, f - lit_only, f)
+            out *= f[:, :, None]
+        return np.where(hit[:, :, None], out, sky)
+
+
+def _party_walls(city: SimCity, p0: np.ndarray, p1: np.ndarray, normal: np.ndarray,
+                 building: np.ndarray) -> np.ndarray:
+    """Walls that touch a neighbouring building (a point just outside the wall lies in another footprint)."""
+    import shapely
+
+    probe = (p0 + p1) / 2 + normal * 0.3
+    polys = [b.footprint for b in city.map.buildings]
+    tree = shapely.STRtree(polys)
+    hit_pt, hit_poly = tree.query(shapely.points(probe), predicate="within")
+    party = np.zeros(len(p0), bool)
+    party[hit_pt[building[hit_pt] != hit_poly]] = True
+    return party
+
+
+def _clip_near(cam: np.ndarray, near: float) -> np.ndarray:
+    """Sutherland-Hodgman clip of a camera-frame polygon against z >= near (only the bbox needs it)."""
+    out = []
+    n = len(cam)
+    for i in range(n):
+        a, b = cam[i], cam[(i + 1) % n]
+        ina, inb = a[2] >= near, b[2] >= near
+        if ina:
+            out.append(a)
+        if ina != inb:
+            t = (near - a[2]) / (b[2] - a[2])
+            out.append(a + t * (b - a))
+    return np.asarray(out)
+
+
+def _clip_far(cam: np.ndarray, far: float) -> np.ndarray:
+    """Clip a camera-frame polygon against z <= far."""
+    flipped = cam * np.array([1.0, 1.0, -1.0])
+    return _clip_near(flipped, -far) * np.array([1.0, 1.0, -1.0])
