@@ -90,8 +90,13 @@ class Appearance:
             a = math.radians(self.motion_angle_deg)
             c = n // 2
             d = self.motion_blur_px / 2
-            cv2.line(kernel, (int(round(c - d * math.cos(a))), int(round(c - d * math.sin(a)))),
-                     (int(round(c + d * math.cos(a))), int(round(c + d * math.sin(a)))), 1.0, 1)
+            cv2.line(
+                kernel,
+                (int(round(c - d * math.cos(a))), int(round(c - d * math.sin(a)))),
+                (int(round(c + d * math.cos(a))), int(round(c + d * math.sin(a)))),
+                1.0,
+                1,
+            )
             img = cv2.filter2D(img, -1, kernel / kernel.sum())
         if self.blur_sigma > 0:
             img = cv2.GaussianBlur(img, (0, 0), self.blur_sigma)

@@ -62,8 +62,9 @@ def _rotate(geom, angle_deg: float):
     return shapely.affinity.rotate(geom, angle_deg, origin=(0.0, 0.0))
 
 
-def subdivide_block(block: Polygon, depth: float, plot_range: tuple[float, float], rng: np.random.Generator,
-                    corner_margin: float) -> list[Polygon]:
+def subdivide_block(
+    block: Polygon, depth: float, plot_range: tuple[float, float], rng: np.random.Generator, corner_margin: float
+) -> list[Polygon]:
     """Split a block into perimeter plots of `depth` metres (courtyard left open), cut perpendicular to each side."""
     inner = block.buffer(-depth, join_style="mitre")
     ring = block.difference(inner) if not inner.is_empty else block
@@ -97,10 +98,18 @@ def eixample(blocks: int = 3, seed: int = 0) -> LayoutPlan:
     pitch = block_m + street_m
     rotation = 44.0
     half = block_m / 2.0
-    octagon = Polygon([
-        (-half + chamfer_m, -half), (half - chamfer_m, -half), (half, -half + chamfer_m), (half, half - chamfer_m),
-        (half - chamfer_m, half), (-half + chamfer_m, half), (-half, half - chamfer_m), (-half, -half + chamfer_m),
-    ])
+    octagon = Polygon(
+        [
+            (-half + chamfer_m, -half),
+            (half - chamfer_m, -half),
+            (half, -half + chamfer_m),
+            (half, half - chamfer_m),
+            (half - chamfer_m, half),
+            (-half + chamfer_m, half),
+            (-half, half - chamfer_m),
+            (-half, -half + chamfer_m),
+        ]
+    )
     footprints = []
     centre = (blocks - 1) / 2.0
     for i in range(blocks):
@@ -114,7 +123,8 @@ def eixample(blocks: int = 3, seed: int = 0) -> LayoutPlan:
     for k, c in enumerate(lines):
         cls = "primary" if k == len(lines) // 2 else "residential"
         for a, b in zip(lines[:-1], lines[1:], strict=True):
-            streets += [_rotate(LineString([(c, a), (c, b)]), rotation), _rotate(LineString([(a, c), (b, c)]), rotation)]
+            streets.append(_rotate(LineString([(c, a), (c, b)]), rotation))
+            streets.append(_rotate(LineString([(a, c), (b, c)]), rotation))
             classes += [cls, cls]
     return LayoutPlan(41.3915, 2.1610, footprints, streets, classes)
 
@@ -127,8 +137,12 @@ def oldtown(size_m: float = 320.0, seed: int = 0) -> LayoutPlan:
     pts = []
     for i in range(n):
         for j in range(n):
-            pts.append(((i + 0.5) * spacing - size_m / 2 + rng.normal(0, 13), (j + 0.5) * spacing - size_m / 2
-                        + rng.normal(0, 13)))
+            pts.append(
+                (
+                    (i + 0.5) * spacing - size_m / 2 + rng.normal(0, 13),
+                    (j + 0.5) * spacing - size_m / 2 + rng.normal(0, 13),
+                )
+            )
     extent = box(-size_m / 2, -size_m / 2, size_m / 2, size_m / 2)
     cells = shapely.voronoi_polygons(shapely.multipoints(pts), extend_to=extent)
     segments: dict[tuple, LineString] = {}

@@ -113,8 +113,9 @@ def occluder_quads(occ: Occluder) -> list[Quad]:
     base = np.array([occ.x, occ.y, 0.0])
     up = np.array([0.0, 0.0, occ.height])
     if occ.kind == "car":
-        colour = rng.choice([[200, 200, 205], [30, 30, 35], [150, 20, 25], [40, 60, 120], [120, 125, 130],
-                             [230, 230, 225]]) + rng.normal(0, 8, 3)
+        colour = rng.choice(
+            [[200, 200, 205], [30, 30, 35], [150, 20, 25], [40, 60, 120], [120, 125, 130], [230, 230, 225]]
+        ) + rng.normal(0, 8, 3)
         colour = np.clip(colour, 0, 255)
         L, W = occ.length * fwd, occ.width * right
         c0 = base - L / 2 - W / 2  # rear-left corner on the ground

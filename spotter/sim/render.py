@@ -52,8 +52,15 @@ class _Target:
 class Renderer:
     """Renders a SimCity; facade textures are generated lazily and kept in a bounded LRU cache."""
 
-    def __init__(self, city: SimCity, ppm: float = 32.0, piece_m: float = 8.0, near_m: float = 0.1,
-                 far_m: float = 400.0, cache_mb: float = 512.0) -> None:
+    def __init__(
+        self,
+        city: SimCity,
+        ppm: float = 32.0,
+        piece_m: float = 8.0,
+        near_m: float = 0.1,
+        far_m: float = 400.0,
+        cache_mb: float = 512.0,
+    ) -> None:
         self.city = city
         self.ppm, self.piece_m, self.near, self.far = ppm, piece_m, near_m, far_m
         x0, y0, _, _ = city.map.bounds()
@@ -86,8 +93,14 @@ class Renderer:
             self._cache.move_to_end(key)
             return tex
         b = int(self.wall_building[wall])
-        tex = facade_texture(self.city.facades[b], float(self.wall_len[wall]), float(self.wall_height[wall]),
-                             int(self.wall_key[wall]), self.ppm / 2**level, blank=bool(self.party[wall]))
+        tex = facade_texture(
+            self.city.facades[b],
+            float(self.wall_len[wall]),
+            float(self.wall_height[wall]),
+            int(self.wall_key[wall]),
+            self.ppm / 2**level,
+            blank=bool(self.party[wall]),
+        )
         self._cache[key] = tex
         self._cache_bytes += tex.nbytes
         while self._cache_bytes > self._cache_limit and len(self._cache) > 1:
@@ -95,14 +108,25 @@ class Renderer:
             self._cache_bytes -= old.nbytes
         return tex
 
-    def render(self, camera: Camera, appearance: Appearance | None = None, occluders: Sequence[Occluder] = ()) -> Render:
+    def render(
+        self, camera: Camera, appearance: Appearance | None = None, occluders: Sequence[Occluder] = ()
+    ) -> Render:
         """Render one view; `occluders` get instance ids -3 - k in the order given."""
         app = appearance or NEUTRAL
         W, H = camera.K.width, camera.K.height
         R = camera.pose.R
         C = camera.pose.C - self.origin
-        tgt = _Target(camera.K.K, R, C, W, H, np.empty((H, W, 3), np.uint8), np.zeros((H, W), np.float32),
-                      np.full((H, W), SKY, np.int32), np.full((H, W), -1, np.int32))
+        tgt = _Target(
+            camera.K.K,
+            R,
+            C,
+            W,
+            H,
+            np.empty((H, W, 3), np.uint8),
+            np.zeros((H, W), np.float32),
+            np.full((H, W), SKY, np.int32),
+            np.full((H, W), -1, np.int32),
+        )
         normals: list[np.ndarray] = []
         shadow_h: list[float] = []
         self._draw_ground(tgt, normals, shadow_h)
@@ -130,12 +154,23 @@ class Renderer:
         shadow_h.append(0.0)
         # Three distance bands with coarser pyramid levels far away, so the far ground does not alias.
         f = float(tgt.K[0, 0])
-        bands = [(0.0, 1.5 * f / self.ground_ppm), (1.5 * f / self.ground_ppm, 3.0 * f / self.ground_ppm),
-                 (3.0 * f / self.ground_ppm, self.far)]
+        bands = [
+            (0.0, 1.5 * f / self.ground_ppm),
+            (1.5 * f / self.ground_ppm, 3.0 * f / self.ground_ppm),
+            (3.0 * f / self.ground_ppm, self.far),
+        ]
         for level, (zmin, zmax) in enumerate(bands):
             tex = self.ground_levels[level]
-            self._draw_quad(tgt, np.array([x0, y1, 0.0]), np.array([x1 - x0, 0.0, 0.0]),
-                            np.array([0.0, -(y1 - y0), 0.0]), tex, GROUND, 0, z_range=(zmin, zmax))
+            self._draw_quad(
+                tgt,
+                np.array([x0, y1, 0.0]),
+                np.array([x1 - x0, 0.0, 0.0]),
+                np.array([0.0, -(y1 - y0), 0.0]),
+                tex,
+                GROUND,
+                0,
+                z_range=(zmin, zmax),
+            )
 
     def _draw_walls(self, tgt: _Target, normals: list, shadow_h: list, app: Appearance) -> None:
         C = tgt.C
@@ -174,11 +209,21 @@ class Renderer:
                 def texture(w=int(w), level=level, c0=c0, c1=c1):
                     return self.wall_texture(w, level)[:, c0:c1]
 
-                self._draw_quad(tgt, top_left, right, np.array([0.0, 0.0, -height]), texture,
-                                int(self.wall_building[w]), sid)
+                self._draw_quad(
+                    tgt, top_left, right, np.array([0.0, 0.0, -height]), texture, int(self.wall_building[w]), sid
+                )
 
-    def _draw_quad(self, tgt: _Target, top_left: np.ndarray, right: np.ndarray, down: np.ndarray,
-                   tex, instance: int, surface: int, z_range: tuple[float, float] | None = None) -> None:
+    def _draw_quad(
+        self,
+        tgt: _Target,
+        top_left: np.ndarray,
+        right: np.ndarray,
+        down: np.ndarray,
+        tex,
+        instance: int,
+        surface: int,
+        z_range: tuple[float, float] | None = None,
+    ) -> None:
         """Warp one textured plane rectangle into the target with a per-pixel depth test.
 
         `tex` is an RGBA array or a callable returning one: it is called only if some pixel of the piece
@@ -221,8 +266,14 @@ class Renderer:
         T = np.array([[1.0 / tw, 0, 0.5 / tw], [0, 1.0 / th, 0.5 / th], [0, 0, 1.0]])
         M = K @ R @ np.stack([right, down, top_left - C], axis=1) @ T
         B = np.array([[1.0, 0, -bx0], [0, 1.0, -by0], [0, 0, 1.0]])
-        patch = cv2.warpPerspective(tex, B @ M, (bx1 - bx0, by1 - by0), flags=cv2.INTER_LINEAR,
-                                    borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0, 0))
+        patch = cv2.warpPerspective(
+            tex,
+            B @ M,
+            (bx1 - bx0, by1 - by0),
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=(0, 0, 0, 0),
+        )
         m &= patch[:, :, 3] > 127
         if not m.any():
             return
@@ -231,16 +282,20 @@ class Renderer:
         tgt.instance[by0:by1, bx0:bx1][m] = instance
         tgt.surface[by0:by1, bx0:bx1][m] = surface
 
-    def _shade(self, tgt: _Target, depth: np.ndarray, normals: np.ndarray, shadow_h: np.ndarray,
-               app: Appearance) -> np.ndarray:
+    def _shade(
+        self, tgt: _Target, depth: np.ndarray, normals: np.ndarray, shadow_h: np.ndarray, app: Appearance
+    ) -> np.ndarray:
         """Sky gradient, Lambert shading with ambient light, and cast-shadow bands on the lower facades."""
         H, W = tgt.height, tgt.width
         K, R = tgt.K, tgt.R
         us = (np.arange(W, dtype=np.float32) - K[0, 2]) / K[0, 0]
         vs = (np.arange(H, dtype=np.float32) - K[1, 2]) / K[1, 1]
         ray_z = R[0, 2] * us[None, :] + R[1, 2] * vs[:, None] + R[2, 2]  # world up-component of each pixel ray
-        ray_n = np.sqrt((R[0, 0] * us[None, :] + R[1, 0] * vs[:, None] + R[2, 0]) ** 2
-                        + (R[0, 1] * us[None, :] + R[1, 1] * vs[:, None] + R[2, 1]) ** 2 + ray_z**2)
+        ray_n = np.sqrt(
+            (R[0, 0] * us[None, :] + R[1, 0] * vs[:, None] + R[2, 0]) ** 2
+            + (R[0, 1] * us[None, :] + R[1, 1] * vs[:, None] + R[2, 1]) ** 2
+            + ray_z**2
+        )
         elev = np.clip(ray_z / ray_n, 0, 1)[:, :, None]
         top, hor = np.asarray(app.sky_top, np.float32), np.asarray(app.sky_horizon, np.float32)
         sky = hor + (top - hor) * np.sqrt(elev)
@@ -260,8 +315,7 @@ class Renderer:
         return np.where(hit[:, :, None], out, sky)
 
 
-def _party_walls(city: SimCity, p0: np.ndarray, p1: np.ndarray, normal: np.ndarray,
-                 building: np.ndarray) -> np.ndarray:
+def _party_walls(city: SimCity, p0: np.ndarray, p1: np.ndarray, normal: np.ndarray, building: np.ndarray) -> np.ndarray:
     """Walls that touch a neighbouring building (a point just outside the wall lies in another footprint)."""
     import shapely
 

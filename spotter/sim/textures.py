@@ -92,7 +92,8 @@ def _window(img, rng, x0, y0, x1, y1, fac: FacadeParams, ppm: float, door: bool)
         return
     hh, ww = gy1 - gy0, gx1 - gx0
     ramp = np.linspace(0, 1, hh, dtype=np.float32)[:, None] * rng.uniform(-30, 50) + np.linspace(
-        0, 1, ww, dtype=np.float32)[None, :] * rng.uniform(-30, 30)
+        0, 1, ww, dtype=np.float32
+    )[None, :] * rng.uniform(-30, 30)
     pane = glass[None, None, :] + ramp[:, :, None]
     if rng.random() < 0.6:  # curtains: a lighter fabric from the top, its own colour and drop
         drop = int(hh * rng.uniform(0.2, 0.9))
@@ -111,8 +112,10 @@ def _window(img, rng, x0, y0, x1, y1, fac: FacadeParams, ppm: float, door: bool)
         my = gy0 + int(hh * (0.35 if not door else 0.25))
         img[my - bar // 2 : my + bar - bar // 2, gx0:gx1] = trim
     if rng.random() < fac.shutter_p:
-        colour = np.array(STYLES[fac.style].palette[0], float) * 0.4 + rng.choice([[20, 90, 50], [90, 60, 30],
-                                                                                   [60, 80, 110]]) * 0.6
+        colour = (
+            np.array(STYLES[fac.style].palette[0], float) * 0.4
+            + rng.choice([[20, 90, 50], [90, 60, 30], [60, 80, 110]]) * 0.6
+        )
         sw = (x1 - x0) * 0.5
         closed = rng.uniform(0, 1)
         for side in (0, 1):
@@ -192,10 +195,23 @@ def _ground_floor(img, rng, fac: FacadeParams, ppm: float, width_m: float, wall_
         _rect(img, dx, top + 0.65 * ppm, dx + door_w, h, wood)
         for py in (0.3, 0.6):
             for px in (0.12, 0.56):
-                _rect(img, dx + px * door_w, top + (0.9 + py * 2.5) * ppm, dx + (px + 0.32) * door_w,
-                      top + (1.5 + py * 2.5) * ppm, wood * 0.75)
-        _text(img, str(int(rng.integers(1, 200))), (int(dx + door_w * 0.35), int(top + 0.55 * ppm)),
-              cv2.FONT_HERSHEY_SIMPLEX, max(0.3, 0.012 * ppm), (240, 240, 240), 1)
+                _rect(
+                    img,
+                    dx + px * door_w,
+                    top + (0.9 + py * 2.5) * ppm,
+                    dx + (px + 0.32) * door_w,
+                    top + (1.5 + py * 2.5) * ppm,
+                    wood * 0.75,
+                )
+        _text(
+            img,
+            str(int(rng.integers(1, 200))),
+            (int(dx + door_w * 0.35), int(top + 0.55 * ppm)),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            max(0.3, 0.012 * ppm),
+            (240, 240, 240),
+            1,
+        )
         x = 0.8 * ppm
         while x + fac.window_w * ppm < w - 0.5 * ppm:
             if not (dx - 1.2 * ppm < x < dx + door_w + 0.3 * ppm):
@@ -207,8 +223,9 @@ def _ground_floor(img, rng, fac: FacadeParams, ppm: float, width_m: float, wall_
             x += fac.spacing * ppm
 
 
-def facade_texture(fac: FacadeParams, width_m: float, height_m: float, wall_key: int, ppm: float,
-                   blank: bool = False) -> np.ndarray:
+def facade_texture(
+    fac: FacadeParams, width_m: float, height_m: float, wall_key: int, ppm: float, blank: bool = False
+) -> np.ndarray:
     """RGBA texture of one wall (row 0 = roof line), deterministic from the building seed and the wall index.
 
     Each element draws from its own random stream with counts fixed in metres, so a texture generated at a
@@ -234,8 +251,9 @@ def facade_texture(fac: FacadeParams, width_m: float, height_m: float, wall_key:
         for f in range(floors):
             y_floor = h - (fac.ground_h + f * fac.floor_h) * ppm  # the floor line of this storey (pixels)
             balcony = rng.random() < fac.balcony_p and f < floors - 1
-            cv2.line(img, (0, int(y_floor)), (w, int(y_floor)), tuple(float(c) for c in trim * 0.85),
-                     max(1, int(0.1 * ppm)))
+            cv2.line(
+                img, (0, int(y_floor)), (w, int(y_floor)), tuple(float(c) for c in trim * 0.85), max(1, int(0.1 * ppm))
+            )
             for c in range(cols):
                 cx = (margin + (c + 0.5) * fac.spacing) * ppm
                 ww = fac.window_w * ppm
@@ -255,8 +273,17 @@ def facade_texture(fac: FacadeParams, width_m: float, height_m: float, wall_key:
 
 
 # Carriageway half-widths in metres by OSM highway class (the rest of the street is sidewalk).
-ROAD_HALF_WIDTH = {"motorway": 9.0, "trunk": 8.0, "primary": 6.0, "secondary": 5.5, "tertiary": 5.0,
-                   "residential": 4.5, "unclassified": 4.0, "living_street": 2.5, "service": 2.5}
+ROAD_HALF_WIDTH = {
+    "motorway": 9.0,
+    "trunk": 8.0,
+    "primary": 6.0,
+    "secondary": 5.5,
+    "tertiary": 5.0,
+    "residential": 4.5,
+    "unclassified": 4.0,
+    "living_street": 2.5,
+    "service": 2.5,
+}
 
 
 def road_half_width(highway) -> float:
@@ -266,8 +293,9 @@ def road_half_width(highway) -> float:
     return ROAD_HALF_WIDTH.get(str(highway).replace("_link", ""), 4.0)
 
 
-def ground_texture(mapdata: MapData, origin: np.ndarray, seed: int, margin_m: float = 80.0,
-                   max_px: int = 4096) -> tuple[np.ndarray, tuple[float, float, float, float], float]:
+def ground_texture(
+    mapdata: MapData, origin: np.ndarray, seed: int, margin_m: float = 80.0, max_px: int = 4096
+) -> tuple[np.ndarray, tuple[float, float, float, float], float]:
     """Top-down RGBA texture of sidewalks, asphalt, lane marks and zebra crossings.
 
     Returns (texture, (x0, y0, x1, y1) extent relative to `origin`, pixels per metre).
@@ -289,23 +317,26 @@ def ground_texture(mapdata: MapData, origin: np.ndarray, seed: int, margin_m: fl
     road_polys = []
     for _, _, d in mapdata.roads.edges(data=True):
         road_polys.append(d["geometry"].buffer(road_half_width(d.get("highway")), cap_style="flat"))
-    nodes = [shapely.Point(dd["x"], dd["y"]).buffer(road_half_width("residential") + 0.5)
-             for _, dd in mapdata.roads.nodes(data=True) if mapdata.roads.degree(_) >= 2]
+    nodes = [
+        shapely.Point(dd["x"], dd["y"]).buffer(road_half_width("residential") + 0.5)
+        for _, dd in mapdata.roads.nodes(data=True)
+        if mapdata.roads.degree(_) >= 2
+    ]
     roads = shapely.unary_union(road_polys + nodes)
     mask = np.zeros((h, w), np.uint8)
     for poly in shapely.get_parts(roads):
-        cv2.fillPoly(mask, [np.round(px(np.asarray(poly.exterior.coords)[:, :2]) * 16).astype(np.int32)], 255,
-                     cv2.LINE_AA, 4)
+        cv2.fillPoly(
+            mask, [np.round(px(np.asarray(poly.exterior.coords)[:, :2]) * 16).astype(np.int32)], 255, cv2.LINE_AA, 4
+        )
         for hole in poly.interiors:
-            cv2.fillPoly(mask, [np.round(px(np.asarray(hole.coords)[:, :2]) * 16).astype(np.int32)], 0,
-                         cv2.LINE_AA, 4)
+            cv2.fillPoly(mask, [np.round(px(np.asarray(hole.coords)[:, :2]) * 16).astype(np.int32)], 0, cv2.LINE_AA, 4)
     curb = cv2.dilate(mask, np.ones((3, 3), np.uint8)) > 0
     asphalt = np.full((h, w, 3), (72, 72, 75), np.float32) + _noise(rng, h, w, ppm, 0.5, 6.0)[:, :, None]
     a = (mask.astype(np.float32) / 255.0)[:, :, None]
     img = img * (1 - a) + asphalt * a
     img[curb & (mask < 250)] *= 0.75
     paint = (232.0, 230.0, 222.0)
-    for u, v, d in mapdata.roads.edges(data=True):
+    for _, _, d in mapdata.roads.edges(data=True):
         line = d["geometry"]
         L = line.length
         half = road_half_width(d.get("highway"))
