@@ -134,6 +134,11 @@ class LocalizerConfig:
     pnp_confidence: float = 0.999
     max_camera_height_m: float = 10.0
     cold_start_top_k: int = 20
+    # query frames wider than this are downscaled (intrinsics scaled with them): XFeat cost grows with pixels
+    query_width: int = 640
+    # GPS mode: centre the search on the GPS fix fused with the Kalman prediction (product of the two
+    # Gaussians) instead of the raw fix, so a noisy fix does not push the window off a well-tracked position
+    fuse_gps_prior: bool = True
 
 
 @dataclass(frozen=True)

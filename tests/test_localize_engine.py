@@ -242,7 +242,8 @@ def test_gps_mode_statuses_for_frames_that_cannot_localize(world, tile):
 def test_gate_rejects_a_gross_jump(world, tile):
     replay = Replay()
     frames, truth = walk(world, replay, 4)
-    loc = make_localizer(tile, replay, "gps")
+    # the raw GPS fix as the search centre, so the jumped fix reaches the far candidates and only the gate is left
+    loc = make_localizer(tile, replay, "gps", cfg=LocalizerConfig(fuse_gps_prior=False))
     for (k, t, img), C in zip(frames[:3], truth[:3], strict=True):
         assert loc.process(FrameInput(str(k), t, img, (C[0], C[1], 2.0))).status == "localized"
     # the query that sees the facade 60 m further east, with GPS pointing there: PnP lands ~60 m away

@@ -9,6 +9,7 @@ import pytest
 
 from spotter.camera import Camera, Intrinsics, Pose
 from spotter.config import LocalizerConfig
+from spotter.localize.engine import fuse_gaussians
 from spotter.localize.kalman import (
     KalmanFilter2D,
     OdometryAligner,
@@ -188,6 +189,12 @@ def test_sqpnp_recovers_pose_in_utm():
     assert angle_diff_deg(res.heading_deg, 30.0) < 1.0
     assert 150 <= res.inliers <= 170
     assert res.rmse_px < 1.0
+
+
+def test_fused_prior_is_the_product_of_gaussians():
+    c, s = fuse_gaussians(np.array([0.0, 0.0]), 3.0, np.array([10.0, 0.0]), 4.0)
+    assert np.allclose(c, [10.0 * 9 / 25, 0.0])  # weight on b = σa² / (σa² + σb²)
+    assert s == pytest.approx(12.0 / 5.0)  # sqrt(9·16/25)
 
 
 def test_unique_correspondences_keeps_most_confident():

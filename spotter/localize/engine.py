@@ -203,6 +203,8 @@ class Localizer:
     def _prior(self, gps: tuple[float, float, float] | None) -> tuple[np.ndarray, float | None] | None:
         """(centre, sigma for the radius) of this frame's search: the GPS fix, else the filter state."""
         if self.mode == "gps":
+            if gps is not None and self.kf is not None and self.cfg.fuse_gps_prior:
+                return fuse_gaussians(np.array(gps[:2]), gps[2], self.kf.x, self.kf.sigma_m)
             if gps is not None:
                 return np.array(gps[:2]), gps[2]
             if self.kf is not None:
@@ -333,6 +335,13 @@ class Localizer:
             gps_northing=fin.gps[1] if fin.gps else None,
             ms=ms,
         )
+
+
+def fuse_gaussians(a: np.ndarray, sigma_a: float, b: np.ndarray, sigma_b: float) -> tuple[np.ndarray, float]:
+    """Product of two isotropic Gaussians: inverse-variance weighted mean and the combined sigma."""
+    va, vb = max(sigma_a, 1e-6) ** 2, max(sigma_b, 1e-6) ** 2
+    w = vb / (va + vb)
+    return w * np.asarray(a, float) + (1.0 - w) * np.asarray(b, float), float(np.sqrt(va * vb / (va + vb)))
 
 
 def _ms(tic: float) -> float:

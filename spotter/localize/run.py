@@ -7,6 +7,7 @@ from pathlib import Path
 
 import cv2
 
+from spotter.camera import Intrinsics
 from spotter.config import SpotterConfig
 from spotter.errors import InputError
 from spotter.geo import Projector
@@ -51,7 +52,7 @@ def build_localizer(
         extractor,
         matcher,
         load_describer(store),
-        seq.intrinsics,
+        working_intrinsics(seq.intrinsics, cfg.localizer.query_width),
         cfg.localizer,
         mode,
         cfg.features.query_max_keypoints,
@@ -59,15 +60,22 @@ def build_localizer(
     )
 
 
-def frame_inputs(seq: Sequence, epsg: int) -> Iterator[FrameInput]:
-    """Frames with GPS projected into the database's UTM zone; unreadable images come as None."""
+def working_intrinsics(intr: Intrinsics, max_width: int) -> Intrinsics:
+    """The camera the engine sees: downscaled to `max_width` pixels wide when the sequence is wider."""
+    if intr.width <= max_width:
+        return intr
+    return intr.scaled(max_width, max(1, round(intr.height * max_width / intr.width)))
+
+
+def frame_inputs(seq: Sequence, epsg: int, intr: Intrinsics) -> Iterator[FrameInput]:
+    """Frames at the working resolution, GPS projected into the database's UTM zone; unreadable images are None."""
     proj = Projector(epsg)
     for f in seq.frames:
         img = cv2.imread(str(f.image), cv2.IMREAD_COLOR)
         if img is not None:
             img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-            if img.shape[:2] != (seq.intrinsics.height, seq.intrinsics.width):
-                img = cv2.resize(img, (seq.intrinsics.width, seq.intrinsics.height), interpolation=cv2.INTER_AREA)
+            if img.shape[:2] != (intr.height, intr.width):
+                img = cv2.resize(img, (intr.width, intr.height), interpolation=cv2.INTER_AREA)
         gps = None
         if f.gps is not None:
             e, n = proj.to_utm(f.gps.lat, f.gps.lon)
@@ -91,7 +99,7 @@ def localize_sequence(
     store = TileStore.open(db, cfg.localizer.tile_cache_size)
     loc = build_localizer(store, seq, mode, cfg, start)
     results = []
-    for fin in frame_inputs(seq, store.epsg):
+    for fin in frame_inputs(seq, store.epsg, loc.K):
         res = loc.process(fin)
         results.append(res)
         if on_frame is not None:
