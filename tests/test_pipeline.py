@@ -1,0 +1,219 @@
+"""Per-tile build on simulator crops: raycast accuracy, occluder removal, PnP from a tile, fetch failures."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+pytest.importorskip("spotter.sim.render")
+
+from spotter.camera import Camera, Intrinsics, Pose  # noqa: E402
+from spotter.config import SpotterConfig  # noqa: E402
+from spotter.geo import tile_id  # noqa: E402
+from spotter.imagery.base import Crop, FetchError, Viewpoint  # noqa: E402
+from spotter.pipeline import build_tile, train_codebook  # noqa: E402
+from spotter.sim.city import SimCity  # noqa: E402
+from spotter.sim.occluders import Occluder  # noqa: E402
+from spotter.sim.render import Renderer  # noqa: E402
+from spotter.tiles.schema import TileGraph  # noqa: E402
+from spotter.tiles.store import read_tile, write_tile  # noqa: E402
+from spotter.vision.facade_filter import multiview_consistency  # noqa: E402
+from spotter.vision.features import get_extractor  # noqa: E402
+from spotter.vision.lift import LiftView, WallIndex, get_lifter  # noqa: E402
+from spotter.vision.masks import get_masker  # noqa: E402
+from spotter.vision.matching import MutualNearestNeighbour  # noqa: E402
+
+W, H = 320, 240
+
+
+class RenderProvider:
+    """Simulator crops straight from the renderer (ground-truth depth and instance ids), with optional failures."""
+
+    name = "sim-test"
+
+    def __init__(self, city: SimCity, occluders=(), fail: frozenset[str] = frozenset(), up: float = 2.5) -> None:
+        self.renderer = Renderer(city)
+        self.occluders = tuple(occluders)
+        self.fail = fail
+        self.up = up
+
+    def camera(self, vp: Viewpoint) -> Camera:
+        K = Intrinsics.from_fov(vp.width, vp.height, vp.fov_deg)
+        return Camera(K, Pose.from_heading([vp.easting, vp.northing, self.up], vp.heading_deg, vp.pitch_deg))
+
+    def fetch(self, vp: Viewpoint) -> Crop:
+        if vp.id in self.fail:
+            raise FetchError("not_found", "no imagery here")
+        cam = self.camera(vp)
+        r = self.renderer.render(cam, occluders=self.occluders)
+        return Crop(vp, r.rgb, cam, pano_id=f"p-{vp.sample_id}", depth=r.depth, instance=r.instance)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """An Eixample street: a point mid-block, the along-street direction and the heading of the nearer facade."""
+    city = SimCity.build("eixample", 0)
+    walls = WallIndex.from_map(city.map)
+    best = None
+    for _, _, d in city.map.roads.edges(data=True):
+        g = d["geometry"]
+        if g.length < 80:
+            continue
+        p, q = g.interpolate(0.45, normalized=True), g.interpolate(0.55, normalized=True)
+        along = math.degrees(math.atan2(q.x - p.x, q.y - p.y)) % 360
+        for side in (along + 90, along - 90):
+            h = math.radians(side)
+            hit = walls.cast(np.array([p.x, p.y, 2.5]), np.array([[math.sin(h), math.cos(h), 0.0]]), 80.0)
+            if hit.hit[0] and (best is None or hit.range_m[0] < best[3]):
+                best = (np.array([p.x, p.y]), along, side % 360, hit.range_m[0])
+    centre, along, side, dist = best
+    return city, walls, centre, along, side, dist
+
+
+def viewpoints_along(centre, along, heading, offsets, prefix="s"):
+    a = math.radians(along)
+    out = []
+    for k, off in enumerate(offsets):
+        e, n = centre[0] + off * math.sin(a), centre[1] + off * math.cos(a)
+        out.append(Viewpoint(f"{prefix}{k}", e, n, heading, 5.0, 90.0, W, H, False))
+    return out
+
+
+def gt_points(crop: Crop, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ground-truth world points from the simulator's depth at keypoints and their instance ids."""
+    x = np.clip(np.round(uv[:, 0]).astype(int), 0, W - 1)
+    y = np.clip(np.round(uv[:, 1]).astype(int), 0, H - 1)
+    z = crop.depth[y, x].astype(np.float64)
+    return crop.camera.unproject(uv, z), crop.instance[y, x]
+
+
+@pytest.fixture(scope="module")
+def xfeat():
+    return get_extractor("xfeat")
+
+
+def test_raycast_matches_simulator_depth_on_facade_keypoints(scene, xfeat):
+    city, walls, centre, along, side, _ = scene
+    provider = RenderProvider(city)
+    cfg = SpotterConfig()
+    masker = get_masker("map", walls, cfg.lift.max_depth_m)
+    lifter = get_lifter("raycast", cfg, walls)
+    within, total = 0, 0
+    for vp in viewpoints_along(centre, along, side, [0.0]) + viewpoints_along(centre, along, side + 40, [5.0], "o"):
+        crop = provider.fetch(vp)
+        feats = xfeat.extract(crop.image, 1024, masker.mask(crop))
+        lifted = lifter.lift(LiftView(crop, feats), [])
+        gt, inst = gt_points(crop, feats.keypoints)
+        facade = inst >= 0
+        err = np.linalg.norm(lifted.xyz[facade] - gt[facade], axis=1)
+        within += int(np.sum(lifted.valid[facade] & (err < 0.5)))
+        total += int(facade.sum())
+    assert total > 300
+    assert within / total >= 0.9
+
+
+def _cars_in_front(walls, centre, along, side, dist, n=3):
+    """Parked cars 3 m in front of the facade, spread along the street around the centre."""
+    a, s = math.radians(along), math.radians(side)
+    cars = []
+    for k, off in enumerate(np.linspace(-6, 6, n)):
+        e = centre[0] + off * math.sin(a) + (dist - 3.0) * math.sin(s)
+        nn = centre[1] + off * math.cos(a) + (dist - 3.0) * math.cos(s)
+        cars.append(Occluder("car", e, nn, along, 4.2, 1.8, 1.5, seed=k))
+    return cars
+
+
+def test_multiview_check_removes_points_on_occluders(scene, xfeat):
+    city, walls, centre, along, side, dist = scene
+    provider = RenderProvider(city, occluders=_cars_in_front(walls, centre, along, side, dist))
+    cfg = SpotterConfig()
+    masker = get_masker("map", walls, cfg.lift.max_depth_m)
+    lifter = get_lifter("raycast", cfg, walls)
+    views, lifted = [], []
+    for vp in viewpoints_along(centre, along, side, [-4.0, 0.0, 4.0]):
+        crop = provider.fetch(vp)
+        feats = xfeat.extract(crop.image, 2048, masker.mask(crop))
+        views.append(LiftView(crop, feats))
+        lifted.append(lifter.lift(views[-1], []))
+    matcher = MutualNearestNeighbour(cfg.features.mnn_min_cosine)
+    res = multiview_consistency(
+        views[1], lifted[1], [(views[0], lifted[0]), (views[2], lifted[2])], matcher, 1.0, 1, walls
+    )
+    _, inst = gt_points(views[1].crop, views[1].features.keypoints)
+    occl = (inst <= -3) & lifted[1].valid
+    facade = (inst >= 0) & lifted[1].valid
+    assert occl.sum() >= 20  # the cars are in view and their keypoints were lifted onto the wall behind
+    removed = 1.0 - res.keep[occl].mean()
+    assert removed >= 0.9
+    assert res.keep[facade].mean() > 0.4
+
+
+def _pnp(tile, crop_q, feats_q, cfg):
+    matcher = MutualNearestNeighbour(cfg.features.mnn_min_cosine)
+    obj, img = [], []
+    for v in range(tile.n_viewpoints):
+        sl = tile.keypoint_slice(v)
+        from spotter.vision.features.base import Features
+
+        fdb = Features(tile.kp_xy[sl], tile.kp_desc[sl].astype(np.float32), tile.kp_conf[sl])
+        m = matcher.match(feats_q, fdb, (W, H), (W, H))
+        obj.append(tile.world_xyz(v)[m.idx1])
+        img.append(feats_q.keypoints[m.idx0])
+    obj, img = np.concatenate(obj), np.concatenate(img)
+    local = obj - obj.mean(axis=0)  # solve in a local frame: UTM magnitudes cost float precision
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(
+        local,
+        img.astype(np.float64),
+        crop_q.camera.K.K,
+        None,
+        reprojectionError=3.0,
+        iterationsCount=2000,
+        flags=cv2.SOLVEPNP_SQPNP,
+    )
+    assert ok and len(inl) >= 12
+    R, _ = cv2.Rodrigues(rvec)
+    return (-R.T @ tvec).ravel() + obj.mean(axis=0)
+
+
+@pytest.mark.slow
+def test_tile_from_sim_localizes_a_fresh_query_within_a_metre(scene, xfeat, tmp_path):
+    city, walls, centre, along, side, _ = scene
+    provider = RenderProvider(city)
+    vps = viewpoints_along(centre, along, side, [-8.0, -4.0, 0.0, 4.0, 8.0])
+    vps.append(vps[0].__class__("gone", vps[0].easting, vps[0].northing, 0.0, 5.0, 90.0, W, H, False))
+    provider.fail = frozenset({vps[-1].id})
+    cfg = SpotterConfig()
+    crops = [provider.fetch(v) for v in vps[:3]]
+    codebook = train_codebook(crops, cfg.override({"global_desc": {"clusters": 8, "pca_dim": 0}}), extractor=xfeat)
+    tid = tile_id(city.map.epsg, centre[0], centre[1], 250.0)
+    graph = TileGraph(np.array(["a"]), np.array([centre]), np.zeros((0, 2), np.int32), np.zeros(0, np.float32))
+    source = {"osm_sha256": city.map.source.sha256, "osm_date": "", "imagery": "sim"}
+    res = build_tile(tid, vps, provider, city.map, cfg, codebook, graph, source, extractor=xfeat)
+    assert [(f.viewpoint_id, f.reason) for f in res.failures] == [("gone_h000", "not_found")]
+    assert res.counts["requested"] == 6 and res.counts["fetched"] == 5 and res.counts["failed"] == 1
+    assert res.counts["extracted"] >= res.counts["lifted"] >= res.counts["facade"] >= res.counts["consistent"] > 200
+    assert set(res.timings) >= {"fetch", "mask", "extract", "lift", "filter", "global"}
+    tile = res.tile
+    assert tile.attrs["failures"] == [{"viewpoint": "gone_h000", "reason": "not_found", "detail": "no imagery here"}]
+    assert tile.attrs["codebook_id"] == codebook.id and tile.attrs["depth_backend"] == "raycast"
+    np.testing.assert_allclose(np.linalg.norm(tile.global_desc.astype(np.float32), axis=1), 1.0, atol=2e-3)
+    # stored 3D points sit on the simulator's surfaces (check viewpoint 2 against its depth)
+    crop2 = provider.fetch(vps[2])
+    gt, _ = gt_points(crop2, tile.kp_xy[tile.keypoint_slice(2)].astype(np.float64))
+    assert np.median(np.linalg.norm(tile.world_xyz(2) - gt, axis=1)) < 0.2
+    write_tile(tile, tmp_path)
+    back = read_tile(next(tmp_path.glob("*.zarr.zip")))
+    np.testing.assert_array_equal(back.kp_xyz, tile.kp_xyz)
+    # a pedestrian query: lower camera, 2 m off the sampled line, turned 15 degrees, between samples
+    a, s = math.radians(along), math.radians(side)
+    qc = np.array(
+        [centre[0] + 2.0 * math.sin(a) + 2.0 * math.sin(s), centre[1] + 2.0 * math.cos(a) + 2.0 * math.cos(s)]
+    )
+    qvp = Viewpoint("q", qc[0], qc[1], side + 15.0, 0.0, 80.0, W, H, False)
+    q = RenderProvider(city, up=1.6).fetch(qvp)
+    fq = xfeat.extract(q.image, cfg.features.query_max_keypoints)
+    est = _pnp(back, q, fq, cfg)
+    assert np.linalg.norm(est - q.camera.pose.C) < 1.0
