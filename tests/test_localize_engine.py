@@ -154,11 +154,8 @@ class Replay:
     def extract(self, image, max_keypoints, mask=None):
         return self.by_key[int(image[0, 0, 0]) + 256 * int(image[0, 1, 0])][0]
 
-    def describe(self, descriptors):
-        for f, g in self.by_key.values():
-            if f.descriptors is descriptors:
-                return g
-        raise KeyError("unknown descriptors")
+    def describe(self, image, features):
+        return self.by_key[int(image[0, 0, 0]) + 256 * int(image[0, 1, 0])][1]
 
 
 @pytest.fixture(scope="module")

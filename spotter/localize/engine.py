@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 
@@ -23,6 +22,7 @@ from spotter.localize.priors import GpsHeading, GpsMotion, SearchRadius, gate_th
 from spotter.localize.streetgraph import StreetGraph
 from spotter.localize.tilestore import TileStore, ViewIndex
 from spotter.vision.features.base import Features, LocalFeatureExtractor, Matcher
+from spotter.vision.globaldesc.base import GlobalDescriptor
 
 MODES = ("gps", "free")
 STATUSES = (
@@ -35,12 +35,6 @@ STATUSES = (
     "time_backwards",
 )
 STAGES = ("features", "retrieval", "matching", "pose", "filter")
-
-
-class GlobalDescriber(Protocol):
-    """What the engine needs of a global-descriptor codebook (e.g. VladCodebook)."""
-
-    def describe(self, descriptors: np.ndarray) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -93,7 +87,7 @@ class Localizer:
         store: TileStore,
         extractor: LocalFeatureExtractor,
         matcher: Matcher,
-        describer: GlobalDescriber,
+        describer: GlobalDescriptor,
         intrinsics: Intrinsics,
         cfg: LocalizerConfig,
         mode: str,
@@ -140,7 +134,7 @@ class Localizer:
 
         tic = time.perf_counter()
         feats = self._features(fin.image)
-        gdesc = self.describer.describe(feats.descriptors) if len(feats) else None
+        gdesc = self.describer.describe(fin.image, feats) if len(feats) else None
         ms["features"] = _ms(tic)
         if gdesc is None or len(feats) < self.cfg.min_pnp_inliers:
             self.radius.record(False)

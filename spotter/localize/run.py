@@ -11,22 +11,27 @@ from spotter.camera import Intrinsics
 from spotter.config import SpotterConfig
 from spotter.errors import InputError
 from spotter.geo import Projector
-from spotter.localize.engine import FrameInput, FrameResult, GlobalDescriber, Localizer
+from spotter.localize.engine import FrameInput, FrameResult, Localizer
 from spotter.localize.sequence import Sequence, read_sequence
 from spotter.localize.tilestore import TileStore
+from spotter.vision.globaldesc.base import GlobalDescriptor
 
 
-def load_describer(store: TileStore) -> GlobalDescriber:
-    """The VLAD codebook the database was built with (its id is recorded in the tiles)."""
+def load_describer(store: TileStore, cfg: SpotterConfig) -> GlobalDescriptor:
+    """The global descriptor the database was built with: its VLAD codebook, or the configured NetVLAD weights."""
     import tempfile
 
-    from spotter.vision.globaldesc.vlad import VladCodebook
+    from spotter.vision.globaldesc import get_global
 
-    # VladCodebook.load reads a path; the bytes come from a catalog or a bundle, so stage them in a temp file
+    backend = str(store.header().get("global_backend") or cfg.global_desc.backend)
+    if backend != "vlad":
+        weights = cfg.global_desc.weights_path
+        return get_global(backend, **({"weights_path": weights} if weights else {}))
+    # the codebook comes as bytes from a catalog or a bundle; VladCodebook loads from a path
     with tempfile.TemporaryDirectory(prefix="spotter-codebook-") as tmp:
         path = Path(tmp) / "codebook.npz"
         path.write_bytes(store.codebook_bytes())
-        return VladCodebook.load(path)
+        return get_global("vlad", codebook_path=path)
 
 
 def build_localizer(
@@ -51,7 +56,7 @@ def build_localizer(
         store,
         extractor,
         matcher,
-        load_describer(store),
+        load_describer(store, cfg),
         working_intrinsics(seq.intrinsics, cfg.localizer.query_width),
         cfg.localizer,
         mode,
