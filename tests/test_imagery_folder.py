@@ -1,0 +1,149 @@
+"""The folder provider: posed photos written here, read back with exact intrinsics and poses; bad rows fail."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from spotter.camera import Pose
+from spotter.errors import InputError
+from spotter.geo import tile_id
+from spotter.imagery.base import FetchError, Viewpoint
+from spotter.imagery.folder import COLUMNS, FolderProvider
+
+EPSG = 32635
+# name, (easting, northing, up), heading, pitch, roll, (fx, fy, cx, cy)
+PHOTOS = [
+    ("a.png", (385512.25, 6672101.5, 1.6), 30.0, 5.0, 0.0, (250.0, 250.0, 160.0, 120.0)),
+    ("b.png", (385530.0, 6672120.125, 2.5), 275.5, -3.0, 2.0, (300.5, 299.5, 158.25, 121.75)),
+    ("c.png", (385760.0, 6672300.0, 1.2), 180.0, 0.0, -1.5, (280.0, 280.0, 160.0, 120.0)),
+]
+
+
+def _write_folder(root: Path, rows: list[dict] | None = None) -> Path:
+    (root / "images").mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(0)
+    if rows is None:
+        rows = []
+        for name, C, heading, pitch, roll, (fx, fy, cx, cy) in PHOTOS:
+            R = Pose.from_heading(C, heading, pitch, roll).R
+            row = {"image": name, "width": 320, "height": 240, "fx": fx, "fy": fy, "cx": cx, "cy": cy,
+                   "epsg": EPSG, "easting": C[0], "northing": C[1], "up": C[2]}  # fmt: skip
+            row.update({f"r{i}{j}": repr(float(R[i, j])) for i in range(3) for j in range(3)})
+            rows.append(row)
+            cv2.imwrite(str(root / "images" / name), rng.integers(0, 255, (240, 320, 3), dtype=np.uint8))
+    with open(root / "poses.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0].keys()))
+        w.writeheader()
+        w.writerows(rows)
+    return root
+
+
+def _rows(root: Path) -> list[dict]:
+    with open(root / "poses.csv", newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_reads_posed_photos_exactly(tmp_path):
+    root = _write_folder(tmp_path / "photos")
+    prov = FolderProvider(root)
+    assert prov.name == "folder" and prov.epsg == EPSG
+    vps = prov.viewpoints()
+    assert [v.sample_id for v in vps] == ["a", "b", "c"]
+    for vp, (name, C, heading, pitch, roll, (fx, fy, cx, cy)) in zip(vps, PHOTOS, strict=True):
+        assert vp.heading_deg == pytest.approx(heading, abs=1e-9)
+        assert vp.pitch_deg == pytest.approx(pitch, abs=1e-9)
+        assert (vp.easting, vp.northing) == (C[0], C[1])
+        assert (vp.width, vp.height) == (320, 240) and not vp.is_intersection
+        assert vp.fov_deg == pytest.approx(2 * np.degrees(np.arctan(160.0 / fx)))
+        assert vp.tile_id == tile_id(EPSG, C[0], C[1], 250.0)
+        crop = prov.fetch(vp)
+        K = crop.camera.K
+        assert (K.width, K.height, K.fx, K.fy, K.cx, K.cy) == (320, 240, fx, fy, cx, cy)
+        expected = Pose.from_heading(C, heading, pitch, roll)
+        assert np.array_equal(crop.camera.pose.R, expected.R)
+        assert np.array_equal(crop.camera.pose.C, np.asarray(C))
+        bgr = cv2.imread(str(root / "images" / name))
+        assert crop.image.shape == (240, 320, 3) and np.array_equal(crop.image, bgr[..., ::-1])
+        # the camera really is that camera: a point 10 m ahead projects to the principal point
+        ahead = np.asarray(C) + 10.0 * expected.R[2]
+        uv, z = crop.camera.project(ahead[None])
+        assert uv[0] == pytest.approx([cx, cy]) and z[0] == pytest.approx(10.0)
+    assert FolderProvider(root, tile_size_m=100.0).viewpoints()[2].tile_id == tile_id(EPSG, 385760.0, 6672300.0, 100)
+    other = Viewpoint("zzz", 0.0, 0.0, 0.0, 0.0, 90.0, 320, 240, False)
+    with pytest.raises(FetchError) as exc:
+        prov.fetch(other)
+    assert exc.value.reason == "unknown_viewpoint"
+
+
+def _error(root: Path, mutate) -> str:
+    rows = _rows(_write_folder(root))
+    mutate(rows)
+    _write_folder(root, rows)
+    with pytest.raises(InputError) as exc:
+        FolderProvider(root)
+    return str(exc.value)
+
+
+def test_bad_rows_name_file_and_line(tmp_path):
+    csvp = tmp_path / "x" / "poses.csv"
+
+    def setv(i, col, value):
+        return lambda rows: rows[i].__setitem__(col, value)
+
+    assert _error(tmp_path / "x", setv(1, "fx", "abc")) == f"{csvp}: line 3: column 'fx' is not a number: 'abc'"
+    assert _error(tmp_path / "x", setv(0, "up", "nan")) == f"{csvp}: line 2: column 'up' is not finite: 'nan'"
+    assert _error(tmp_path / "x", setv(0, "width", "32.5")) == (
+        f"{csvp}: line 2: column 'width' must be a whole number >= 1, got '32.5'"
+    )
+    assert _error(tmp_path / "x", setv(2, "r00", "0.5")).startswith(
+        f"{csvp}: line 4: rotation r00..r22 is not orthonormal (max |R R^T - I| = "
+    )
+    assert _error(tmp_path / "x", setv(0, "image", "missing.png")) == (
+        f"{csvp}: line 2: image file not found: images/missing.png"
+    )
+    assert _error(tmp_path / "x", setv(1, "image", "a.png")) == f"{csvp}: line 3: image a.png is listed twice"
+    assert _error(tmp_path / "x", setv(1, "epsg", "32634")) == (
+        f"{csvp}: photos use several EPSG codes (32634, 32635); use one"
+    )
+    assert _error(tmp_path / "x", setv(0, "epsg", "999999")) == f"{csvp}: line 2: unknown EPSG code 999999"
+    assert _error(tmp_path / "x", setv(0, "fy", "0")) == f"{csvp}: line 2: focal lengths fx, fy must be positive"
+
+    def reflect(rows):
+        for j in range(3):
+            rows[0][f"r0{j}"] = repr(-float(rows[0][f"r0{j}"]))
+
+    assert _error(tmp_path / "x", reflect) == f"{csvp}: line 2: rotation r00..r22 is a reflection (det < 0)"
+
+
+def test_bad_folders(tmp_path):
+    with pytest.raises(InputError, match=r"^imagery folder not found: .*nowhere$"):
+        FolderProvider(tmp_path / "nowhere")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match=r"^.*empty: no poses.csv \(a posed-photo folder holds images/ and"):
+        FolderProvider(tmp_path / "empty")
+    (tmp_path / "cols").mkdir()
+    (tmp_path / "cols" / "poses.csv").write_text("image,width,height\n")
+    with pytest.raises(InputError) as exc:
+        FolderProvider(tmp_path / "cols")
+    assert str(exc.value) == f"{tmp_path / 'cols' / 'poses.csv'}: missing columns: " + ", ".join(COLUMNS[3:])
+    (tmp_path / "none").mkdir()
+    (tmp_path / "none" / "poses.csv").write_text(",".join(COLUMNS) + "\n")
+    with pytest.raises(InputError, match=r"poses.csv: no photos listed$"):
+        FolderProvider(tmp_path / "none")
+
+
+def test_unreadable_or_resized_image_fails_at_fetch(tmp_path):
+    root = _write_folder(tmp_path / "p")
+    prov = FolderProvider(root)
+    vps = prov.viewpoints()
+    (root / "images" / "a.png").write_bytes(b"not a png")
+    with pytest.raises(InputError, match=r"poses.csv: line 2: cannot read image .*a.png$"):
+        prov.fetch(vps[0])
+    cv2.imwrite(str(root / "images" / "b.png"), np.zeros((100, 200, 3), np.uint8))
+    with pytest.raises(InputError, match=r"line 3: image b.png is 200x100 but poses.csv says 320x240$"):
+        prov.fetch(vps[1])
