@@ -1,0 +1,101 @@
+"""Localizer speed end to end on this CPU, per stage, in GPS and GPS-free mode (a benchmark, not a test).
+
+Builds (once, reused on later runs) a simulated city, a pedestrian sequence and the database around it with
+the project's own commands, then localizes the sequence at the working resolution (640 px wide, e.g. 640x360)
+and prints milliseconds per stage, FPS of the engine and FPS end to end (image decode + resize included).
+
+    .venv/bin/python benchmarks/bench_localize.py --workdir bench-out/localize --seconds 30
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from spotter.config import SpotterConfig
+from spotter.eval.metrics import score
+from spotter.eval.trajectory import read_trajectory
+from spotter.localize.engine import STAGES
+from spotter.localize.output import write_all
+from spotter.localize.run import localize_sequence
+from spotter.localize.sequence import read_ground_truth
+
+
+def spotter(*args: str) -> None:
+    subprocess.run([sys.executable, "-c", "from spotter.cli import main; main()", *args], check=True)
+
+
+def prepare(work: Path, layout: str, seconds: float, gps_sigma: float, seed: int) -> tuple[Path, Path, Path]:
+    """City, one sequence and the database covering it (bbox = the walk plus 150 m)."""
+    city, seqs, catalog = work / "city", work / f"seq_sigma{gps_sigma:g}", work / "catalog"
+    if not (city / "map.json").is_file():
+        spotter("sim", "city", "--layout", layout, "--seed", "0", "--out", str(city))
+    if not list(seqs.glob("*/frames.csv")):
+        spotter("sim", "sequences", "--city", str(city), "--count", "1", "--seconds", str(seconds),
+                "--gps-sigma", str(gps_sigma), "--seed", str(seed), "--out", str(seqs))  # fmt: skip
+    seq = sorted(seqs.glob("*/frames.csv"))[0].parent
+    gt = next(p for p in (seq / "gt.csv", seqs / "gt.csv", seq.parent / f"{seq.name}_gt.csv") if p.is_file())
+    if not (catalog / "catalog.parquet").is_file():
+        truth = read_ground_truth(gt)
+        lat = np.array([g.lat for g in truth])
+        lon = np.array([g.lon for g in truth])
+        dlat, dlon = 150 / 111_320, 150 / (111_320 * np.cos(np.radians(lat.mean())))
+        bbox = f"{lon.min() - dlon},{lat.min() - dlat},{lon.max() + dlon},{lat.max() + dlat}"
+        spotter("build", "--region", str(city), "--bbox", bbox, "--imagery", "sim", "--catalog", str(catalog))
+    return catalog, seq, gt
+
+
+def run_mode(catalog: Path, seq: Path, gt: Path, mode: str, start, out: Path) -> dict:
+    cfg = SpotterConfig()
+    stamps: list[float] = []
+    t0 = time.perf_counter()
+    results, epsg = localize_sequence(catalog, seq, mode, cfg, start, lambda r: stamps.append(time.perf_counter()))
+    wall = stamps[-1] - t0
+    write_all(out, results, epsg)
+    s = score(read_trajectory(out), read_ground_truth(gt))
+    # the first frame pays for model and tile loading; steady state is measured from frame 2 on
+    steady = np.diff(stamps[1:])
+    return {
+        "mode": mode,
+        "frames": len(results),
+        "localized": sum(r.status == "localized" for r in results),
+        "ms_per_stage": {st: float(np.mean([r.ms.get(st, 0.0) for r in results[1:]])) for st in STAGES},
+        "ms_engine": float(np.mean([r.ms_total for r in results[1:]])),
+        "fps_engine": s.fps,
+        "fps_end_to_end": float(1.0 / np.mean(steady)) if len(steady) else None,
+        "fps_including_startup": len(results) / wall,
+        "ape_mean": s.ape_mean,
+        "r5": s.r5,
+        "r10": s.r10,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--workdir", type=Path, default=Path("bench-out/localize"))
+    ap.add_argument("--layout", default="eixample")
+    ap.add_argument("--seconds", type=float, default=30.0)
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args()
+    args.workdir.mkdir(parents=True, exist_ok=True)
+    catalog, seq, gt = prepare(args.workdir, args.layout, args.seconds, 0.0, args.seed)
+    first = read_ground_truth(gt)[0]
+    rows = [
+        run_mode(catalog, seq, gt, "gps", None, args.workdir / "gps.csv"),
+        run_mode(catalog, seq, gt, "free", (first.lat, first.lon), args.workdir / "free.csv"),
+    ]
+    for r in rows:
+        stages = "  ".join(f"{k} {v:6.1f}" for k, v in r["ms_per_stage"].items())
+        print(f"{r['mode']:>4}: engine {r['ms_engine']:6.1f} ms ({r['fps_engine']:.1f} FPS), end to end "
+              f"{r['fps_end_to_end']:.1f} FPS | {stages} | localized {r['localized']}/{r['frames']}")  # fmt: skip
+    print(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
