@@ -22,6 +22,7 @@ from spotter.tiles.schema import TileGraph  # noqa: E402
 from spotter.tiles.store import read_tile, write_tile  # noqa: E402
 from spotter.vision.facade_filter import multiview_consistency  # noqa: E402
 from spotter.vision.features import get_extractor  # noqa: E402
+from spotter.vision.features.base import Features  # noqa: E402
 from spotter.vision.lift import LiftView, WallIndex, get_lifter  # noqa: E402
 from spotter.vision.masks import get_masker  # noqa: E402
 from spotter.vision.matching import MutualNearestNeighbour  # noqa: E402
@@ -156,8 +157,6 @@ def _pnp(tile, crop_q, feats_q, cfg):
     obj, img = [], []
     for v in range(tile.n_viewpoints):
         sl = tile.keypoint_slice(v)
-        from spotter.vision.features.base import Features
-
         fdb = Features(tile.kp_xy[sl], tile.kp_desc[sl].astype(np.float32), tile.kp_conf[sl])
         m = matcher.match(feats_q, fdb, (W, H), (W, H))
         obj.append(tile.world_xyz(v)[m.idx1])
@@ -183,7 +182,7 @@ def test_tile_from_sim_localizes_a_fresh_query_within_a_metre(scene, xfeat, tmp_
     city, walls, centre, along, side, _ = scene
     provider = RenderProvider(city)
     vps = viewpoints_along(centre, along, side, [-8.0, -4.0, 0.0, 4.0, 8.0])
-    vps.append(vps[0].__class__("gone", vps[0].easting, vps[0].northing, 0.0, 5.0, 90.0, W, H, False))
+    vps.append(Viewpoint("gone", vps[0].easting, vps[0].northing, 0.0, 5.0, 90.0, W, H, False))
     provider.fail = frozenset({vps[-1].id})
     cfg = SpotterConfig()
     crops = [provider.fetch(v) for v in vps[:3]]
@@ -217,3 +216,47 @@ def test_tile_from_sim_localizes_a_fresh_query_within_a_metre(scene, xfeat, tmp_
     fq = xfeat.extract(q.image, cfg.features.query_max_keypoints)
     est = _pnp(back, q, fq, cfg)
     assert np.linalg.norm(est - q.camera.pose.C) < 1.0
+
+
+def _write_posed_folder(folder, crops):
+    """Simulator crops as a posed-photo folder: images/*.png and poses.csv (DESIGN.md's columns)."""
+    (folder / "images").mkdir(parents=True)
+    rotation = ",".join(f"r{i}{j}" for i in range(3) for j in range(3))
+    rows = [f"image,width,height,fx,fy,cx,cy,epsg,easting,northing,up,{rotation}"]
+    for crop, epsg in crops:
+        name = f"{crop.viewpoint.sample_id}.png"
+        cv2.imwrite(str(folder / "images" / name), cv2.cvtColor(crop.image, cv2.COLOR_RGB2BGR))
+        K, C, R = crop.camera.K, crop.camera.pose.C, crop.camera.pose.R
+        vals = [name, K.width, K.height, K.fx, K.fy, K.cx, K.cy, epsg, *C.tolist(), *R.ravel().tolist()]
+        rows.append(",".join(repr(v) if isinstance(v, float) else str(v) for v in vals))
+    (folder / "poses.csv").write_text("\n".join(rows) + "\n")
+
+
+@pytest.mark.slow
+def test_folder_of_posed_photos_builds_by_multiview_and_localizes_a_held_back_photo(scene, xfeat, tmp_path):
+    folder_mod = pytest.importorskip("spotter.imagery.folder")
+    city, walls, centre, along, side, _ = scene
+    render = RenderProvider(city)
+    offsets = [-6.0, -4.0, -2.0, 0.0, 2.0, 4.0, 6.0]
+    crops = [render.fetch(v) for v in viewpoints_along(centre, along, side, offsets, "p")]
+    held = render.fetch(viewpoints_along(centre, along, side + 10, [1.0], "held")[0])  # between photos, turned 10°
+    _write_posed_folder(tmp_path / "photos", [(c, city.map.epsg) for c in crops])
+    provider = folder_mod.FolderProvider(tmp_path / "photos")
+    vps = provider.viewpoints()
+    cfg = SpotterConfig().override({"global_desc": {"clusters": 8, "pca_dim": 0}})
+    codebook = train_codebook([provider.fetch(v) for v in vps[:3]], cfg, extractor=xfeat)
+    tid = vps[0].tile_id
+    graph = TileGraph(np.zeros(0, str), np.zeros((0, 2)), np.zeros((0, 2), np.int32), np.zeros(0, np.float32))
+    res = build_tile(tid, vps, provider, None, cfg, codebook, graph, {"imagery": "folder"}, extractor=xfeat)
+    tile = res.tile
+    assert tile.attrs["depth_backend"] == "multiview" and tile.attrs["mask_backend"] == "none"
+    assert res.counts["consistent"] > 300
+    # triangulated points against the simulator's depth (10-40 m facades): median error under 0.5 m
+    errs = []
+    for v, crop in enumerate(crops):
+        gt, inst = gt_points(crop, tile.kp_xy[tile.keypoint_slice(v)].astype(np.float64))
+        errs.append(np.linalg.norm(tile.world_xyz(v) - gt, axis=1)[inst >= 0])
+    assert np.median(np.concatenate(errs)) < 0.5
+    fq = xfeat.extract(held.image, cfg.features.query_max_keypoints)
+    est = _pnp(tile, held, fq, cfg)
+    assert np.linalg.norm(est - held.camera.pose.C) < 0.5
