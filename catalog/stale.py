@@ -13,7 +13,7 @@ class RegionExpectation:
     """What a current tile of a region is built with: config hash, codebook, OSM source checksum."""
 
     config_hash: str
-    codebook_id: str
+    codebook_id: str | None  # None: not judged (a new codebook will be trained anyway)
     osm_sha256: str
 
 
@@ -51,7 +51,7 @@ def find_stale(
         if want is not None:
             if rec.config_hash != want.config_hash:
                 reasons.append(f"config {rec.config_hash} != {want.config_hash}")
-            if rec.codebook_id != want.codebook_id:
+            if want.codebook_id is not None and rec.codebook_id != want.codebook_id:
                 reasons.append(f"codebook {rec.codebook_id} != {want.codebook_id}")
             if rec.osm_sha256 != want.osm_sha256:
                 reasons.append("OSM source changed")

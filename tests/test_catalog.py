@@ -205,3 +205,21 @@ def test_stac_export_links_every_tile(tmp_path):
     item = json.loads((root.parent / items[0]).read_text())
     assert item["id"] == TIDS[0] and item["properties"]["sha256"] == cat.record(TIDS[0]).sha256
     assert (root.parent / "items" / item["assets"]["tile"]["href"]).resolve() == cat.tile_path(TIDS[0]).resolve()
+
+
+def test_catalog_cli_list_show_json(tmp_path, run_cli):
+    cat = Catalog.create(tmp_path / "cat")
+    cat.publish([stage(cat, make_tile(t, n_vp=2)) for t in TIDS])
+    res = run_cli("catalog", "list", "--catalog", cat.root, "--json")
+    data = json.loads(res.out)
+    assert res.code == 0 and data["version"] == 1
+    assert [t["tile_id"] for t in data["tiles"]] == sorted(TIDS) and data["tiles"][0]["n_viewpoints"] == 2
+    res = run_cli("catalog", "show", TIDS[1], "--catalog", cat.root, "--json")
+    shown = json.loads(res.out)
+    assert shown["sha256"] == cat.record(TIDS[1]).sha256 and shown["geometry"].startswith("POLYGON ((")
+    res = run_cli("catalog", "show", "32631_1_1_100", "--catalog", cat.root)
+    assert res.code == 2 and "tile 32631_1_1_100 is not in the catalog" in res.err
+    res = run_cli("catalog", "list", "--catalog", tmp_path / "missing")
+    assert res.code == 2 and res.err.strip().endswith(
+        f"catalog folder not found (no catalog.json): {tmp_path / 'missing'}"
+    )
