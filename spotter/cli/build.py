@@ -2,11 +2,48 @@
 
 from __future__ import annotations
 
+import json
+from contextlib import contextmanager
 from pathlib import Path
 
 import typer
 
-from spotter.errors import NotBuiltError
+from spotter.config import SpotterConfig
+from spotter.errors import InputError
+
+
+@contextmanager
+def _live_progress():
+    """A rich progress bar fed by the flow's BuildProgress reports; yields (on_start, on_progress)."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    console = Console(stderr=True)
+    bar = Progress(
+        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[status]}"),
+        TimeElapsedColumn(), console=console, transient=False,
+    )  # fmt: skip
+    tasks: dict[str, int] = {}
+
+    def on_start(prefect_ui: str, dashboard: str) -> None:
+        console.print(f"Prefect UI: {prefect_ui}")
+        console.print(f"Dask dashboard: {dashboard}")
+
+    def on_progress(p) -> None:
+        if p.region not in tasks:
+            tasks[p.region] = bar.add_task(f"tiles {p.region}", total=p.tiles_total, status="")
+        status = (
+            f"failed {p.tiles_failed}  skipped {p.tiles_skipped}  {p.viewpoints} viewpoints "
+            f"({p.viewpoints_per_s:.1f}/s, {p.viewpoint_failures} failed)"
+        )
+        bar.update(tasks[p.region], completed=p.tiles_done + p.tiles_failed, total=p.tiles_total, status=status)
+
+    with bar:
+        yield on_start, on_progress
+
+
+def _print_summary(summary: dict) -> None:
+    print(json.dumps(summary, indent=1))
 
 
 def build(
@@ -22,7 +59,23 @@ def build(
     config: Path = typer.Option(None, help="YAML configuration file."),
 ) -> None:
     """Build the facade-landmark database of a region, tile by tile, and publish it in a catalog."""
-    raise NotBuiltError("spotter build is not built yet")
+    from flows.run import run_build
+    from tasks.region import RegionSpec
+
+    spec = RegionSpec.make(region, str(osm) if osm else None, bbox, imagery)
+    overrides: dict = {}
+    if tile_size is not None:
+        if tile_size <= 0:
+            raise InputError(f"--tile-size must be positive, got {tile_size}")
+        overrides["tiles"] = {"size_m": tile_size}
+    if features is not None:
+        overrides["features"] = {"backend": features}
+    cfg = SpotterConfig.load(config, overrides)
+    with _live_progress() as (on_start, on_progress):
+        summary = run_build(spec, catalog, cfg, workers, dask_address, on_start, on_progress)
+    _print_summary(summary)
+    if summary["failed"]:
+        raise typer.Exit(1)
 
 
 def refresh(
@@ -31,7 +84,15 @@ def refresh(
     config: Path = typer.Option(None, help="YAML configuration file."),
 ) -> None:
     """Rebuild only the stale tiles of a catalog."""
-    raise NotBuiltError("spotter refresh is not built yet")
+    from flows.run import run_refresh
+
+    if config is not None:
+        SpotterConfig.from_yaml(config)  # bad YAML is a usage error before any cluster starts
+    with _live_progress() as (on_start, on_progress):
+        summary = run_refresh(catalog, max_age, config, on_start=on_start, on_progress=on_progress)
+    _print_summary(summary)
+    if any(b["failed"] for b in summary["builds"]):
+        raise typer.Exit(1)
 
 
 def bundle(
@@ -44,4 +105,7 @@ def bundle(
     out: Path = typer.Option(..., help="Bundle file to write."),
 ) -> None:
     """Pack the tiles of an area into one signed bundle file for devices."""
-    raise NotBuiltError("spotter bundle is not built yet")
+    from flows.bundle import pack_bundle
+
+    summary = pack_bundle(str(catalog), str(out), bbox, around, radius, since, str(sign) if sign else None)
+    _print_summary(summary)

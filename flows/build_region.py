@@ -1,0 +1,122 @@
+"""`build_region`: region -> map -> viewpoints by tile -> codebook (once, versioned) -> tiles on Dask -> publish.
+
+Idempotent: a tile whose published record matches the region's config hash, codebook and OSM source (and
+whose file verifies) is skipped, so a crashed or interrupted run resumes where it stopped. Each finished tile
+is published as soon as it is done (one catalog version per tile), so a crash loses only tiles in flight.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from prefect import flow, get_run_logger
+from prefect.futures import as_completed
+
+from catalog.folder import Catalog, StagedTile, sha256_file, utc_now
+from catalog.geometry import tile_polygon_wkb
+from catalog.records import TileRecord
+from flows.progress import BuildProgress, report
+from spotter.config import SpotterConfig
+from tasks.build import build_tile_task, viewpoints_to_params
+from tasks.codebook import ensure_codebook
+from tasks.region import RegionSpec, load_map, region_viewpoints
+
+
+def _is_current(cat: Catalog, rec: TileRecord | None, config_hash: str, codebook_id: str, osm_sha: str) -> bool:
+    if rec is None or (rec.config_hash, rec.codebook_id, rec.osm_sha256) != (config_hash, codebook_id, osm_sha):
+        return False
+    path = cat.tile_path(rec.tile_id)
+    return path.is_file() and path.stat().st_size == rec.bytes and sha256_file(path) == rec.sha256
+
+
+def staged_from_summary(summary: dict[str, Any]) -> StagedTile:
+    """Rebuild the publishable StagedTile from a build task's small summary."""
+    record = TileRecord(geometry=tile_polygon_wkb(summary["tile_id"]), **summary["record"])
+    return StagedTile(Path(summary["staging"]), record)
+
+
+@flow(name="build-region", flow_run_name="build-{spec[name]}", log_prints=False, persist_result=False)
+def build_region(
+    spec: dict[str, Any],
+    catalog_dir: str,
+    config: dict[str, Any],
+    only_tiles: list[str] | None = None,
+) -> dict[str, Any]:
+    """Build (or resume) one region into the catalog; `only_tiles` forces a rebuild of exactly those tiles."""
+    logger = get_run_logger()
+    region = RegionSpec.from_dict(spec)
+    cfg = SpotterConfig.from_dict(config)
+    cat = Catalog.create(catalog_dir)
+    cat.clean_staging()
+    mapdata = load_map(region, cfg)
+    groups = region_viewpoints(region, cfg, cat.root / "cache" / "imagery")
+    codebook_id, codebooks = ensure_codebook(cat, region, cfg, groups)
+    cat.set_region(
+        region.name,
+        {
+            "spec": region.to_dict(),
+            "epsg": mapdata.epsg,
+            "config": cfg.to_dict(),
+            "config_hash": cfg.hash(),
+            "codebook_id": codebook_id,
+            "osm": {"name": mapdata.source.name, "sha256": mapdata.source.sha256, "date": mapdata.source.date},
+            "updated_at": utc_now(),
+            "codebooks": codebooks,
+        },
+    )
+    existing = {r.tile_id: r for r in cat.records()}
+    if only_tiles is not None:
+        todo = [t for t in sorted(only_tiles) if t in groups]
+    else:
+        todo = [
+            t
+            for t in sorted(groups)
+            if not _is_current(cat, existing.get(t), cfg.hash(), codebook_id, mapdata.source.sha256)
+        ]
+    progress = BuildProgress(region=region.name, tiles_total=len(todo), tiles_skipped=len(groups) - len(todo))
+    report(progress)
+    logger.info("%s: %d tiles to build, %d current", region.name, len(todo), progress.tiles_skipped)
+    futures = [
+        build_tile_task.submit(
+            t, viewpoints_to_params(groups[t]), region.to_dict(), str(cat.root), cfg.to_dict(), codebook_id
+        )  # fmt: skip
+        for t in todo
+    ]
+    tile_of = {f.task_run_id: t for f, t in zip(futures, todo, strict=True)}
+    built, failed = [], {}
+    for future in as_completed(futures):
+        try:
+            summary = future.result()
+        except Exception as exc:  # a tile that failed all its retries; the others carry on
+            failed[tile_of[future.task_run_id]] = f"{type(exc).__name__}: {exc}"
+            progress.tiles_failed += 1
+            report(progress)
+            continue
+        version = cat.publish([staged_from_summary(summary)])
+        built.append({"tile_id": summary["tile_id"], "version": version, "viewpoints": summary["viewpoints"],
+                      "failures": summary["failures"], "seconds": summary["seconds"]})  # fmt: skip
+        progress.tiles_done += 1
+        progress.viewpoints += summary["viewpoints"]
+        progress.viewpoint_failures += sum(summary["failures"].values())
+        report(progress)
+    return {
+        "region": region.name,
+        "catalog_version": cat.version,
+        "codebook_id": codebook_id,
+        "tiles_planned": len(groups),
+        "tiles_skipped": progress.tiles_skipped,
+        "built": sorted(built, key=lambda b: b["tile_id"]),
+        "failed": failed,
+        "viewpoints": progress.viewpoints,
+        "viewpoint_failures": progress.viewpoint_failures,
+    }
+
+
+def task_runner(dask_address: str | None, workers: int):
+    """A DaskTaskRunner on an existing scheduler, or on a temporary local cluster of `workers` processes."""
+    from prefect_dask import DaskTaskRunner
+
+    if dask_address:
+        return DaskTaskRunner(address=dask_address)
+    return DaskTaskRunner(cluster_kwargs={"n_workers": workers, "threads_per_worker": 1, "processes": True})

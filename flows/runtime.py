@@ -1,0 +1,139 @@
+"""Where a build runs: one Prefect API for the whole build and a Dask cluster (local processes or remote).
+
+With no PREFECT_API_URL configured, every Dask worker process would start its own temporary Prefect
+server (NOTES.md); instead one `prefect server start` subprocess on 127.0.0.1 serves the build and is
+stopped at the end. Telemetry is off; Dask's scratch space goes under the given folder.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+from spotter.errors import InputError
+
+SERVER_START_TIMEOUT_S = 120.0
+
+
+def free_port() -> int:
+    """A TCP port that is free on 127.0.0.1 right now."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def _healthy(api_url: str) -> bool:
+    try:
+        with urllib.request.urlopen(f"{api_url}/health", timeout=1.0) as resp:
+            return resp.status == 200
+    except OSError:
+        return False
+
+
+@dataclass
+class PrefectApi:
+    """The Prefect API a build talks to, and its UI address."""
+
+    api_url: str
+    ui_url: str
+    embedded: bool
+
+
+@contextmanager
+def prefect_api(home: Path | None = None) -> Iterator[PrefectApi]:
+    """Use the configured PREFECT_API_URL, or run one embedded server for the duration of the block."""
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    configured = os.environ.get("PREFECT_API_URL")
+    if configured:
+        yield PrefectApi(configured, configured.removesuffix("/api"), embedded=False)
+        return
+    home = Path(home or tempfile.mkdtemp(prefix="spotter-prefect-"))
+    home.mkdir(parents=True, exist_ok=True)
+    port = free_port()
+    api_url = f"http://127.0.0.1:{port}/api"
+    env = {**os.environ, "PREFECT_HOME": str(home), "PREFECT_SERVER_ANALYTICS_ENABLED": "false"}
+    log = open(home / "server.log", "wb")  # noqa: SIM115 - closed in finally, after the server stops
+    cmd = [sys.executable, "-m", "prefect", "server", "start", "--host", "127.0.0.1", "--port", str(port)]
+    proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + SERVER_START_TIMEOUT_S
+        while not _healthy(api_url):
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"embedded Prefect server did not start; see {home / 'server.log'}")
+            time.sleep(0.3)
+        from prefect.settings import PREFECT_API_URL, temporary_settings
+
+        os.environ["PREFECT_API_URL"] = api_url  # inherited by local Dask worker processes
+        try:
+            with temporary_settings({PREFECT_API_URL: api_url}):
+                yield PrefectApi(api_url, f"http://127.0.0.1:{port}", embedded=True)
+                _flush_prefect_logs()
+        finally:
+            os.environ.pop("PREFECT_API_URL", None)
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        log.close()
+
+
+def _flush_prefect_logs() -> None:
+    """Send buffered run logs to the API before the embedded server stops."""
+    from prefect.logging.handlers import APILogHandler
+
+    APILogHandler.flush()
+
+
+@dataclass
+class DaskCluster:
+    """The scheduler a build submits to and its dashboard address."""
+
+    address: str
+    dashboard: str
+    workers: int
+
+
+@contextmanager
+def dask_cluster(workers: int, address: str | None, scratch: Path) -> Iterator[DaskCluster]:
+    """Connect to `address`, or start a LocalCluster of `workers` single-threaded processes on 127.0.0.1."""
+    import dask
+    from dask.distributed import Client, LocalCluster
+
+    scratch.mkdir(parents=True, exist_ok=True)
+    os.environ["DASK_TEMPORARY_DIRECTORY"] = str(scratch)
+    dask.config.set({"temporary-directory": str(scratch)})
+    if address:
+        try:
+            client = Client(address, timeout="10s")
+        except OSError as exc:
+            raise InputError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+        with client:
+            n = len(client.scheduler_info(n_workers=-1)["workers"])
+            yield DaskCluster(address, client.dashboard_link, n)
+        return
+    if workers < 1:
+        raise InputError(f"--workers must be at least 1, got {workers}")
+    cluster = LocalCluster(
+        n_workers=workers,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address="127.0.0.1:0",
+        local_directory=str(scratch),
+    )
+    try:
+        yield DaskCluster(cluster.scheduler_address, cluster.dashboard_link, workers)
+    finally:
+        cluster.close()

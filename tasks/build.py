@@ -1,0 +1,89 @@
+"""The per-tile build task: fetch, extract, lift, write the tile to staging; return a small summary.
+
+One tile is one unit of work. The tile's arrays never enter Prefect or Dask results: the task writes the
+Zarr file under the catalog's staging/ and returns its checksum and counts; the flow publishes it.
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+from dataclasses import asdict
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+from prefect import task
+from prefect.cache_policies import NO_CACHE
+from prefect.tasks import exponential_backoff
+
+from catalog.folder import Catalog
+from catalog.records import record_for_tile
+from spotter.config import SpotterConfig
+from spotter.geo import TileKey
+from spotter.imagery.base import Viewpoint
+from tasks.region import RegionSpec, load_map, make_region_provider
+
+
+def viewpoints_to_params(viewpoints: list[Viewpoint]) -> list[dict[str, Any]]:
+    """Viewpoints as plain dicts (small, JSON-able task parameters)."""
+    return [asdict(v) for v in viewpoints]
+
+
+@lru_cache(maxsize=2)
+def _codebook(path: str):
+    from spotter.vision.globaldesc import VladCodebook
+
+    return VladCodebook.load(path)
+
+
+def build_one_tile(
+    tile_id: str, viewpoints: list[dict[str, Any]], spec: dict[str, Any], catalog_dir: str, config: dict[str, Any],
+    codebook_id: str,
+) -> dict[str, Any]:  # fmt: skip
+    """Build one tile into staging/ and return {tile_id, staging, record, failures, seconds} (no arrays)."""
+    from spotter.pipeline import build_tile
+    from spotter.tiles.store import write_tile
+    from spotter.tiling import tile_graph
+
+    start = time.perf_counter()
+    cfg = SpotterConfig.from_dict(config)
+    region = RegionSpec.from_dict(spec)
+    cat = Catalog(catalog_dir)
+    mapdata = load_map(region, cfg)
+    provider = make_region_provider(region, cfg, cat.root / "cache" / "imagery")
+    codebook = _codebook(str(cat.codebook_path(codebook_id)))
+    graph = tile_graph(mapdata, TileKey.parse(tile_id), cfg.tiles.halo_m)
+    source = {"osm_name": mapdata.source.name, "osm_sha256": mapdata.source.sha256, "osm_date": mapdata.source.date,
+              "imagery": provider.name, "region": region.name}  # fmt: skip
+    vps = [Viewpoint(**v) for v in viewpoints]
+    result = build_tile(tile_id, vps, provider, mapdata, cfg, codebook, graph, source)
+    path = cat.staging_path(tile_id, uuid.uuid4().hex[:12])
+    sha = write_tile(result.tile, path)
+    failures: dict[str, int] = {}
+    for failure in result.failures:
+        failures[failure.reason] = failures.get(failure.reason, 0) + 1
+    record = record_for_tile(
+        result.tile, sha, Path(path).stat().st_size, region.name, provider.name,
+        n_failures=len(result.failures), osm_sha256=mapdata.source.sha256, osm_date=mapdata.source.date,
+    )  # fmt: skip
+    return {
+        "tile_id": tile_id,
+        "staging": str(path),
+        "record": record.summary(),
+        "viewpoints": len(vps),
+        "failures": failures,
+        "seconds": time.perf_counter() - start,
+    }
+
+
+build_tile_task = task(
+    build_one_tile,
+    name="build-tile",
+    task_run_name="build-{tile_id}",
+    retries=2,
+    retry_delay_seconds=exponential_backoff(backoff_factor=5),
+    retry_jitter_factor=0.5,
+    persist_result=False,
+    cache_policy=NO_CACHE,
+)

@@ -1,0 +1,92 @@
+"""The region's VLAD codebook: trained once per region on a spread-out sample of its crops, versioned.
+
+A codebook is reused while the region's config hash and OSM source are unchanged; otherwise a new one is
+trained (on a Dask worker), stored as codebooks/<id>.npz and appended to the region's codebook history.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from prefect import task
+from prefect.cache_policies import NO_CACHE
+
+from catalog.folder import Catalog, utc_now
+from spotter.config import SpotterConfig
+from spotter.imagery.base import FetchError, Viewpoint
+from tasks.build import viewpoints_to_params
+from tasks.region import RegionSpec, load_map, make_region_provider
+
+
+def sample_viewpoints(groups: dict[str, list[Viewpoint]], count: int) -> list[Viewpoint]:
+    """`count` viewpoints spread evenly over the region (every k-th in tile-id order), all of them if fewer."""
+    flat = [vp for tid in sorted(groups) for vp in groups[tid]]
+    if len(flat) <= count:
+        return flat
+    step = len(flat) / count
+    return [flat[int(i * step)] for i in range(count)]
+
+
+def train_region_codebook(
+    viewpoints: list[dict[str, Any]], spec: dict[str, Any], catalog_dir: str, config: dict[str, Any]
+) -> str:
+    """Fetch the sample crops, train the codebook, store it in the catalog; returns its id."""
+    from spotter.pipeline import effective_config, train_codebook
+    from spotter.vision.lift import WallIndex
+    from spotter.vision.masks import get_masker
+
+    cfg = SpotterConfig.from_dict(config)
+    region = RegionSpec.from_dict(spec)
+    cat = Catalog(catalog_dir)
+    mapdata = load_map(region, cfg)
+    provider = make_region_provider(region, cfg, cat.root / "cache" / "imagery")
+    run = effective_config(cfg, True)
+    masker = get_masker(run.lift.mask, WallIndex.from_map(mapdata), run.lift.max_depth_m)
+    crops = []
+    for v in viewpoints:
+        try:
+            crops.append(provider.fetch(Viewpoint(**v)))
+        except FetchError:
+            continue
+    codebook = train_codebook(crops, cfg, masker=masker)
+    with tempfile.TemporaryDirectory(dir=cat.codebooks_dir) as tmp:
+        path = codebook.save(Path(tmp) / f"{codebook.id}.npz")
+        cat.add_codebook(codebook.id, path)
+    return codebook.id
+
+
+train_codebook_task = task(
+    train_region_codebook,
+    name="train-codebook",
+    task_run_name="codebook-{spec[name]}",
+    retries=2,
+    retry_delay_seconds=10,
+    persist_result=False,
+    cache_policy=NO_CACHE,
+)
+
+
+def ensure_codebook(
+    cat: Catalog, region: RegionSpec, cfg: SpotterConfig, groups: dict[str, list[Viewpoint]]
+) -> tuple[str, list[dict[str, Any]]]:
+    """The codebook id for this build and the region's codebook history (a new entry when one was trained).
+
+    Called inside a flow: training is submitted to the flow's task runner. Non-VLAD builds need none ("").
+    """
+    if cfg.global_desc.backend != "vlad":
+        return "", []
+    entry = cat.info()["regions"].get(region.name, {})
+    history = list(entry.get("codebooks", []))
+    osm_sha = load_map(region, cfg).source.sha256
+    for past in reversed(history):
+        if (past["config_hash"], past["osm_sha256"]) == (cfg.hash(), osm_sha) and cat.codebook_path(
+            past["id"]
+        ).exists():
+            return past["id"], history
+    sample = viewpoints_to_params(sample_viewpoints(groups, cfg.global_desc.codebook_images))
+    codebook_id = train_codebook_task.submit(sample, region.to_dict(), str(cat.root), cfg.to_dict()).result()
+    history.append({"id": codebook_id, "version": len(history) + 1, "trained_at": utc_now(),
+                    "config_hash": cfg.hash(), "osm_sha256": osm_sha})  # fmt: skip
+    return codebook_id, history

@@ -1,0 +1,124 @@
+"""Region specs (what to build) and per-process loading of a region's map, viewpoints and imagery provider.
+
+A spec is a small JSON-able record, so it travels as a task parameter and is stored in catalog.json for
+refreshes; the map and provider are rebuilt from it inside each worker process (cached there), so neither
+heavy objects nor secrets (the GSV key comes from the environment) pass through Prefect or Dask.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+from spotter.config import SpotterConfig
+from spotter.errors import InputError
+from spotter.geo import parse_bbox
+from spotter.imagery.base import Viewpoint
+from spotter.mapdata import MapData
+
+
+@dataclass(frozen=True)
+class RegionSpec:
+    """Where a region's map and imagery come from: a built-in/sim-city `region` or an `osm` file, and a bbox."""
+
+    name: str
+    region: str | None = None
+    osm: str | None = None
+    bbox: tuple[float, float, float, float] | None = None
+    imagery: str = "sim"
+
+    @classmethod
+    def make(cls, region: str | None, osm: str | None, bbox: str | None, imagery: str) -> RegionSpec:
+        """Validate CLI-style inputs into a spec (exactly one of region / osm; bbox as W,S,E,N)."""
+        if (region is None) == (osm is None):
+            raise InputError("give exactly one of --region or --osm")
+        box = parse_bbox(bbox) if bbox else None
+        if osm is not None:
+            path = Path(osm).resolve()
+            if not path.is_file():
+                raise InputError(f"OSM file not found: {osm}")
+            return cls(name=path.name.split(".")[0], osm=str(path), bbox=box, imagery=imagery)
+        from spotter.sim.city import BUILTIN_LAYOUTS
+
+        if region in BUILTIN_LAYOUTS:
+            return cls(name=region, region=region, bbox=box, imagery=imagery)
+        folder = Path(region)
+        if not (folder / "city.json").is_file():
+            raise InputError(f"region '{region}' is neither {', '.join(BUILTIN_LAYOUTS)} nor a sim city folder")
+        return cls(name=folder.resolve().name, region=str(folder.resolve()), bbox=box, imagery=imagery)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["bbox"] = list(self.bbox) if self.bbox else None
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RegionSpec:
+        return cls(**{**d, "bbox": tuple(d["bbox"]) if d.get("bbox") else None})
+
+    def key(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+
+@lru_cache(maxsize=4)
+def _city(spec_key: str):
+    from spotter.sim.city import SimCity, crop_map, load_region
+
+    spec = RegionSpec.from_dict(json.loads(spec_key))
+    if spec.osm is not None:
+        return None
+    if spec.bbox is None:
+        return load_region(spec.region)
+    if spec.region == "helsinki":
+        return SimCity.build("helsinki", seed=0, bbox=spec.bbox)
+    city = load_region(spec.region)
+    city.map = crop_map(city.map, spec.bbox)
+    return city
+
+
+def load_city(spec: RegionSpec):
+    """The simulated city of a `region` spec (None for an OSM-file spec); cached per process."""
+    return _city(spec.key())
+
+
+@lru_cache(maxsize=4)
+def _map(spec_key: str, network: str) -> MapData:
+    spec = RegionSpec.from_dict(json.loads(spec_key))
+    if spec.osm is not None:
+        from spotter.osm import load_osm
+
+        return load_osm(spec.osm, network=network, bbox=spec.bbox)
+    return _city(spec_key).map
+
+
+def load_map(spec: RegionSpec, cfg: SpotterConfig) -> MapData:
+    """The region's MapData (UTM); cached per process so each worker loads it once."""
+    mapdata = _map(spec.key(), cfg.sampling.network)
+    if mapdata.roads.number_of_edges() == 0:
+        raise InputError(f"region '{spec.name}' has no streets (empty region)")
+    return mapdata
+
+
+def make_region_provider(spec: RegionSpec, cfg: SpotterConfig, cache_dir: Path):
+    """The imagery provider for a region (sim renders the region's city; gsv reads its key from the env)."""
+    from spotter.imagery import make_provider
+
+    mapdata = load_map(spec, cfg)
+    return make_provider(spec.imagery, region=load_city(spec), epsg=mapdata.epsg, cache_dir=cache_dir, cfg=cfg)
+
+
+def region_viewpoints(spec: RegionSpec, cfg: SpotterConfig, cache_dir: Path) -> dict[str, list[Viewpoint]]:
+    """All viewpoints of the region grouped by tile id (road sampling, or the posed photos of a folder)."""
+    from spotter.tiling import group_by_tile, plan_region
+
+    mapdata = load_map(spec, cfg)
+    if spec.imagery.startswith("folder:"):
+        groups = group_by_tile(make_region_provider(spec, cfg, cache_dir).viewpoints())
+    else:
+        groups = plan_region(mapdata, cfg)
+    if not groups:
+        raise InputError(f"region '{spec.name}' has no viewpoints (empty region)")
+    return groups
