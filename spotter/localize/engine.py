@@ -227,7 +227,7 @@ class Localizer:
         else:
             centre, sigma = prior
             r = self.radius.radius(sigma)
-            index = self.store.index_around(centre[0], centre[1], r + self.cfg.neighbour_radius_m)
+            index = self.store.index_around(centre[0], centre[1], r)
             mask = retrieval.spatial_mask(index, centre, r)
             if self.mode == "free":
                 mask &= self._street_mask(index, centre, r)

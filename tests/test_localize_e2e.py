@@ -1,0 +1,81 @@
+"""Done-when of issue 7, end to end on the simulator: city -> database -> sequences -> localize -> evaluate.
+
+GPS mode with σ = 0 reaches R@5 m >= 80 %; with σ = 30 m the mean APE rises by at most 30 %; GPS-free mode from a
+known start reaches R@10 m >= 80 %. Everything runs through the CLI as a user would.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from spotter.localize.sequence import read_ground_truth
+
+pytestmark = pytest.mark.slow
+
+SECONDS = 24.0
+SEED = 3
+
+
+def _gt(folder):
+    return folder / "gt.csv"
+
+
+def _one_sequence(root):
+    found = sorted(p.parent for p in root.glob("*/frames.csv"))
+    assert found, f"no sequence under {root}"
+    return found[0]
+
+
+@pytest.fixture(scope="module")
+def chain(tmp_path_factory):
+    from spotter.cli import main
+
+    def run(*args):
+        try:
+            main([str(a) for a in args])
+        except SystemExit as exc:
+            assert exc.code in (0, None), f"spotter {' '.join(map(str, args))} exited {exc.code}"
+
+    root = tmp_path_factory.mktemp("e2e")
+    city = root / "city"
+    run("sim", "city", "--layout", "eixample", "--seed", 0, "--out", city)
+    seqs = {}
+    for sigma in (0, 30):
+        out = root / f"seq{sigma}"
+        run("sim", "sequences", "--city", city, "--count", 1, "--seconds", SECONDS, "--gps-sigma", sigma,
+            "--seed", SEED, "--out", out)  # fmt: skip
+        seqs[sigma] = _one_sequence(out)
+    truth = read_ground_truth(_gt(seqs[0]))
+    lat, lon = np.array([g.lat for g in truth]), np.array([g.lon for g in truth])
+    m = 90.0
+    dlat, dlon = m / 111_320, m / (111_320 * np.cos(np.radians(lat.mean())))
+    bbox = f"{lon.min() - dlon},{lat.min() - dlat},{lon.max() + dlon},{lat.max() + dlat}"
+    catalog = root / "catalog"
+    run("build", "--region", city, "--bbox", bbox, "--imagery", "sim", "--catalog", catalog, "--workers", 1)
+    return {"root": root, "catalog": catalog, "seqs": seqs, "start": f"{lat[0]},{lon[0]}"}
+
+
+def _localize_and_score(run_cli, chain, name, seq, *extra):
+    out = chain["root"] / f"{name}.csv"
+    r = run_cli("localize", "--db", chain["catalog"], "--sequence", seq, "--out", out, *extra)
+    assert r.code == 0, r.err
+    e = run_cli("evaluate", "--pred", out, "--gt", _gt(seq), "--json", "--plot", chain["root"] / f"{name}.png")
+    assert e.code == 0, e.err
+    scores = json.loads(e.out)
+    print(name, scores)
+    return scores
+
+
+def test_gps_mode_sigma0_and_sigma30(run_cli, chain):
+    s0 = _localize_and_score(run_cli, chain, "gps0", chain["seqs"][0], "--mode", "gps")
+    assert s0["r5"] >= 0.80
+    s30 = _localize_and_score(run_cli, chain, "gps30", chain["seqs"][30], "--mode", "gps")
+    assert s30["ape_mean"] <= 1.30 * s0["ape_mean"]
+
+
+def test_gps_free_mode_from_known_start(run_cli, chain):
+    s = _localize_and_score(run_cli, chain, "free", chain["seqs"][0], "--mode", "free", "--start", chain["start"])
+    assert s["r10"] >= 0.80
