@@ -147,6 +147,11 @@ class LightGlueMatcher:
         import torch
 
         _check_dims(f0, f1)
+        expected = int(self._model.conf.input_dim)
+        if f0.descriptors.shape[1] != expected:
+            raise InputError(
+                f"lightglue for {self.features} expects {expected}-D descriptors, got {f0.descriptors.shape[1]}-D"
+            )
         if len(f0) == 0 or len(f1) == 0:
             return _empty()
 
