@@ -147,3 +147,29 @@ def test_unreadable_or_resized_image_fails_at_fetch(tmp_path):
     cv2.imwrite(str(root / "images" / "b.png"), np.zeros((100, 200, 3), np.uint8))
     with pytest.raises(InputError, match=r"line 3: image b.png is 200x100 but poses.csv says 320x240$"):
         prov.fetch(vps[1])
+
+
+def test_registry_builds_providers_by_spec(tmp_path):
+    from spotter.config import SpotterConfig
+    from spotter.imagery import PROVIDERS, make_provider
+
+    assert set(PROVIDERS) == {"sim", "gsv", "folder"}
+    root = _write_folder(tmp_path / "p")
+    cfg = SpotterConfig().override({"tiles": {"size_m": 100.0}})
+    prov = make_provider(f"folder:{root}", cfg=cfg)
+    assert isinstance(prov, FolderProvider) and prov.tile_size_m == 100.0
+    assert make_provider(f"folder:{root}", epsg=EPSG).epsg == EPSG
+    cases = {
+        "street": "unknown imagery 'street' (choose from sim, gsv, folder:PATH)",
+        "gsv:x": "unknown imagery 'gsv:x' (choose from sim, gsv, folder:PATH)",
+        "folder:": "imagery 'folder' needs a path: folder:PATH",
+        "sim": "imagery 'sim' needs a simulated city (use --region, not --osm)",
+        "gsv": "imagery 'gsv' needs the region's EPSG code",
+    }
+    for spec, msg in cases.items():
+        with pytest.raises(InputError) as exc:
+            make_provider(spec)
+        assert str(exc.value) == msg
+    with pytest.raises(InputError) as exc:
+        make_provider(f"folder:{root}", epsg=32634)
+    assert str(exc.value) == f"imagery folder {root} is in EPSG:32635 but the region is in EPSG:32634"
