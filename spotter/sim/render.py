@@ -308,7 +308,8 @@ class Renderer:
             f = factor[np.maximum(surf, 0)]
             if app.shadow_strength > 0:
                 height = tgt.C[2] + np.where(np.isfinite(depth), depth, 0) * ray_z
-                shadowed = hit & (height < shadow_h[np.maximum(surf, 0)])
+                band = shadow_h[np.maximum(surf, 0)]
+                shadowed = hit & (band > 0) & (height < band)
                 lit_only = app.diffuse * lam[np.maximum(surf, 0)] * app.shadow_strength
                 f = np.where(shadowed, f - lit_only, f)
             out *= f[:, :, None]

@@ -1,0 +1,40 @@
+"""The `sim` imagery provider: crops from the built-in street-view simulator, with depth and instance truth.
+
+Like the `gsv` provider it snaps each viewpoint to the nearest simulated panorama first and returns the
+camera at the snapped position, so the pipeline sees the same geometry it would see from Street View.
+"""
+
+from __future__ import annotations
+
+from spotter.errors import InputError
+from spotter.imagery.base import Crop, FetchError, Viewpoint
+from spotter.sim.capture import StreetViewSim
+from spotter.sim.city import SimCity
+
+
+class SimProvider:
+    """ImageryProvider over a SimCity; `epsg` (if given) must be the city's UTM zone."""
+
+    name = "sim"
+
+    def __init__(self, city: SimCity, epsg: int | None = None, seed: int = 0, radius_m: float = 50.0) -> None:
+        if epsg is not None and epsg != city.map.epsg:
+            raise InputError(f"sim city is in EPSG:{city.map.epsg}, viewpoints were given in EPSG:{epsg}")
+        self.city = city
+        self.sim = StreetViewSim(city, seed=seed)
+        self.radius_m = radius_m
+
+    def fetch(self, viewpoint: Viewpoint) -> Crop:
+        """Snap to the nearest pano within the radius and render the crop (FetchError 'zero_results' if none)."""
+        pano = self.sim.nearest(viewpoint.easting, viewpoint.northing, self.radius_m)
+        if pano is None:
+            raise FetchError("zero_results", f"no simulated pano within {self.radius_m:g} m of {viewpoint.id}")
+        render, camera = self.sim.render_crop(
+            pano.pano_id,
+            viewpoint.heading_deg,
+            viewpoint.pitch_deg,
+            viewpoint.fov_deg,
+            viewpoint.width,
+            viewpoint.height,
+        )
+        return Crop(viewpoint, render.rgb, camera, pano.pano_id, pano.date, render.depth, render.instance)
