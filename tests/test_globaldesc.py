@@ -101,6 +101,10 @@ def test_codebook_save_load_round_trip(tmp_path):
     back = VladCodebook.load(path)
     assert back.id == cb.id
     np.testing.assert_array_equal(back.describe(d[:150]), cb.describe(d[:150]))
+    assert VladCodebook.from_bytes(cb.to_bytes()).id == cb.id
+    assert path.read_bytes() == cb.to_bytes()
+    with pytest.raises(InputError, match=r"^codebook bytes is not a VLAD codebook \(.npz\)"):
+        VladCodebook.from_bytes(b"not an npz")
     plain = VladCodebook.load(VladCodebook(cb.centroids).save(tmp_path / "plain.npz"))
     assert plain.pca_components is None and plain.dim == 8 * 32
     with pytest.raises(InputError, match="^VLAD codebook not found: .*missing.npz$"):

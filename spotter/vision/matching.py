@@ -103,7 +103,9 @@ def _renamed(state: dict[str, Any], n_layers: int) -> dict[str, Any]:
     return out
 
 
-def _build_lightglue(features: str, weights_path: str | Path | None, search_path: Sequence[str] | None, **conf: Any):
+def _build_lightglue(
+    features: str, weights_path: str | Path | None, search_path: Sequence[str] | None, **conf: Any
+) -> Any:
     from kornia.feature import LightGlue
 
     preset = {k: v for k, v in LightGlue.features[features].items() if k != "weights"}

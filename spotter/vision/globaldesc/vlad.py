@@ -7,6 +7,7 @@ describe(): hard-assign to the nearest centroid, sum residuals, intra-normalise 
 from __future__ import annotations
 
 import hashlib
+import io
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -148,9 +149,15 @@ class VladCodebook:
         p = Path(path)
         if p.suffix != ".npz":
             p = p.with_suffix(".npz")
-        arrays = {name: getattr(self, name) for name in _ARRAYS if getattr(self, name) is not None}
-        np.savez(p, format_version=np.array(FORMAT_VERSION), **arrays)
+        p.write_bytes(self.to_bytes())
         return p
+
+    def to_bytes(self) -> bytes:
+        """The .npz file content, for storing the codebook inside a tile, catalog or bundle."""
+        arrays = {name: getattr(self, name) for name in _ARRAYS if getattr(self, name) is not None}
+        buf = io.BytesIO()
+        np.savez(buf, format_version=np.array(FORMAT_VERSION), **arrays)
+        return buf.getvalue()
 
     @classmethod
     def load(cls, path: str | Path) -> VladCodebook:
@@ -158,8 +165,17 @@ class VladCodebook:
         p = Path(path)
         if not p.is_file():
             raise InputError(f"VLAD codebook not found: {p}")
+        return cls._from_npz(p, str(p))
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> VladCodebook:
+        """Read a codebook from to_bytes() output; InputError when malformed."""
+        return cls._from_npz(io.BytesIO(data), "codebook bytes")
+
+    @classmethod
+    def _from_npz(cls, source: Path | io.BytesIO, p: str) -> VladCodebook:
         try:
-            with np.load(p, allow_pickle=False) as z:
+            with np.load(source, allow_pickle=False) as z:
                 data = {name: z[name] for name in z.files}
         except (OSError, ValueError) as exc:
             raise InputError(f"{p} is not a VLAD codebook (.npz): {exc}") from exc
