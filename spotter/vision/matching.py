@@ -111,7 +111,10 @@ def _build_lightglue(
     preset = {k: v for k, v in LightGlue.features[features].items() if k != "weights"}
     model = LightGlue(features=None, **{**preset, **conf})
     state = _renamed(LIGHTGLUE_WEIGHTS[features](weights_path, search_path), model.conf.n_layers)
-    missing, _unexpected = model.load_state_dict(state, strict=False)
+    try:
+        missing, _unexpected = model.load_state_dict(state, strict=False)
+    except RuntimeError as exc:
+        raise InputError(f"LightGlue weights do not fit the {features} preset: {str(exc).splitlines()[0]}") from exc
     learned = [k for k in missing if k in dict(model.named_parameters())]
     if learned:
         raise InputError(f"LightGlue weights for {features} lack {len(learned)} parameters, e.g. {learned[0]}")
@@ -156,6 +159,9 @@ class LightGlueMatcher:
             )
         if len(f0) == 0 or len(f1) == 0:
             return _empty()
+        for f, size in ((f0, size0), (f1, size1)):
+            if np.any(f.keypoints < 0) or np.any(f.keypoints > np.asarray(size, np.float32)):
+                raise InputError(f"keypoints lie outside their {size[0]}x{size[1]} image (sizes are width, height)")
 
         def side(f: Features, size: tuple[int, int]) -> dict[str, torch.Tensor]:
             return {
