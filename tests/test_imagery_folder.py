@@ -173,3 +173,78 @@ def test_registry_builds_providers_by_spec(tmp_path):
     with pytest.raises(InputError) as exc:
         make_provider(f"folder:{root}", epsg=32634)
     assert str(exc.value) == f"imagery folder {root} is in EPSG:32635 but the region is in EPSG:32634"
+
+
+def _write_colmap(root: Path, georef_names: list[str], model: str = "PINHOLE", params: str = "250 250 160 120"):
+    """A COLMAP text model of PHOTOS in a made-up frame: X_model = R_g^T (X - t_g) / s."""
+    from scipy.spatial.transform import Rotation
+
+    s_g = 0.25
+    R_g = Rotation.from_euler("zyx", [40.0, 5.0, -3.0], degrees=True).as_matrix()
+    t_g = np.array([385400.0, 6672000.0, 0.5])
+    (root / "images").mkdir(parents=True, exist_ok=True)
+    (root / "sparse" / "0").mkdir(parents=True)
+    (root / "sparse" / "0" / "cameras.txt").write_text(f"# Camera list\n1 {model} 320 240 {params}\n")
+    lines = [
+        "# Image list with two lines of data per image:",
+        "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
+    ]
+    rng = np.random.default_rng(1)
+    for k, (name, C, heading, pitch, roll, _) in enumerate(PHOTOS, start=1):
+        pose = Pose.from_heading(C, heading, pitch, roll)
+        R_m = pose.R @ R_g
+        C_m = R_g.T @ (np.asarray(C) - t_g) / s_g
+        q = Rotation.from_matrix(R_m).as_quat(scalar_first=True)
+        t = -R_m @ C_m
+        lines.append(f"{k} {' '.join(repr(float(v)) for v in [*q, *t])} 1 {name}")
+        lines.append("" if k % 2 else "10.5 20.25 -1")
+        cv2.imwrite(str(root / "images" / name), rng.integers(0, 255, (240, 320, 3), dtype=np.uint8))
+    (root / "sparse" / "0" / "images.txt").write_text("\n".join(lines) + "\n")
+    refs = {name: C for name, C, *_ in PHOTOS}
+    geo = ["# EPSG:32635"] + [f"{n} {refs[n][0]!r} {refs[n][1]!r} {refs[n][2]!r}" for n in georef_names]
+    (root / "georef.txt").write_text("\n".join(geo) + "\n")
+    return root
+
+
+def test_colmap_model_with_georegistration(tmp_path):
+    root = _write_colmap(tmp_path / "m", ["a.png", "b.png", "c.png"])
+    prov = FolderProvider(root)
+    assert prov.epsg == EPSG
+    vps = prov.viewpoints()
+    assert [v.sample_id for v in vps] == ["a", "b", "c"]
+    for vp, (name, C, heading, pitch, roll, _) in zip(vps, PHOTOS, strict=True):
+        crop = prov.fetch(vp)
+        expected = Pose.from_heading(C, heading, pitch, roll)
+        assert np.allclose(crop.camera.pose.R, expected.R, atol=1e-9)
+        assert np.allclose(crop.camera.pose.C, C, atol=1e-6)
+        assert vp.heading_deg == pytest.approx(heading, abs=1e-6) and vp.pitch_deg == pytest.approx(pitch, abs=1e-6)
+        K = crop.camera.K
+        assert (K.width, K.height, K.fx, K.fy, K.cx, K.cy) == (320, 240, 250.0, 250.0, 160.0, 120.0)
+        assert np.array_equal(crop.image, cv2.imread(str(root / "images" / name))[..., ::-1])
+
+
+def test_colmap_distortion_is_removed_on_fetch(tmp_path):
+    root = _write_colmap(tmp_path / "m", ["a.png", "b.png", "c.png"], "OPENCV", "250 251 160 120 -0.1 0.02 0.001 0")
+    prov = FolderProvider(root)
+    crop = prov.fetch(prov.viewpoints()[0])
+    K = np.array([[250.0, 0, 160.0], [0, 251.0, 120.0], [0, 0, 1]])
+    raw = cv2.imread(str(root / "images" / "a.png"))[..., ::-1]
+    assert np.array_equal(crop.image, cv2.undistort(np.ascontiguousarray(raw), K, np.array([-0.1, 0.02, 0.001, 0])))
+    assert not np.array_equal(crop.image, raw)
+
+
+def test_colmap_errors(tmp_path):
+    root = _write_colmap(tmp_path / "few", ["a.png", "b.png"])
+    with pytest.raises(InputError, match=r"georef.txt: needs at least 3 reference images, got 2$"):
+        FolderProvider(root)
+    root = _write_colmap(tmp_path / "odd", ["a.png", "b.png", "c.png"], "FISHEYE", "1 2 3")
+    with pytest.raises(InputError, match=r"cameras.txt: line 2: unsupported camera model FISHEYE \(use SIMPLE_PINHOLE"):
+        FolderProvider(root)
+    root = _write_colmap(tmp_path / "bad", ["a.png", "b.png", "c.png"])
+    text = (root / "georef.txt").read_text().replace("6672120.125", "6672135.125")  # b 15 m off: wrong model
+    (root / "georef.txt").write_text(text)
+    with pytest.raises(InputError, match=r"georef.txt: the model does not fit the reference positions \(max residual"):
+        FolderProvider(root)
+    (root / "georef.txt").unlink()
+    with pytest.raises(InputError, match=r"bad: a COLMAP model needs a geo-registration file georef.txt$"):
+        FolderProvider(root)
