@@ -89,6 +89,7 @@ class _Clock:
         self.seconds: dict[str, float] = {}
 
     def add(self, stage: str, since: float) -> float:
+        """Add the time since `since` to `stage`; returns now, the start of the next stage."""
         now = time.perf_counter()
         self.seconds[stage] = self.seconds.get(stage, 0.0) + now - since
         return now

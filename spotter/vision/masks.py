@@ -25,6 +25,8 @@ _SUBPIXEL_BITS = 4
 
 
 class FacadeMasker(Protocol):
+    """A facade-mask backend."""
+
     name: str
 
     def mask(self, crop: Crop) -> np.ndarray | None:

@@ -30,6 +30,7 @@ class Lifted:
 
     @classmethod
     def empty(cls, n: int) -> Lifted:
+        """n points, none valid."""
         return cls(np.full((n, 3), np.nan), np.zeros(n), np.zeros(n, dtype=bool))
 
     def __len__(self) -> int:
@@ -37,6 +38,8 @@ class Lifted:
 
 
 class Lifter(Protocol):
+    """A 3D lifting backend."""
+
     name: str
 
     def lift(self, view: LiftView, neighbours: Sequence[LiftView]) -> Lifted:

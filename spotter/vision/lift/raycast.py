@@ -31,6 +31,7 @@ class RayHits:
 
     @property
     def hit(self) -> np.ndarray:
+        """Which rays met a wall."""
         return np.isfinite(self.depth)
 
 
@@ -44,6 +45,7 @@ class WallIndex:
 
     @classmethod
     def from_map(cls, map_data: MapData) -> WallIndex:
+        """Index the walls of a map."""
         return cls(map_data.walls())
 
     def near(self, xy: np.ndarray, radius: float) -> np.ndarray:
