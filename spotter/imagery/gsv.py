@@ -220,7 +220,7 @@ class GsvProvider:
         for attempt in range(self.retries + 1):
             if attempt:
                 self.stats.retries[reason] = self.stats.retries.get(reason, 0) + 1
-                self._sleep(self._backoff(attempt, retry_after))
+                self._sleep(self.backoff_delay(attempt, retry_after))
             retry_after = None
             self._bucket.acquire()
             self.stats.requests += 1
@@ -237,7 +237,7 @@ class GsvProvider:
                 raise FetchError("denied", f"HTTP 403 from {self.base_url}{path} (key not valid for this API?)")
             if code == 429:
                 reason, detail = "rate_limited", f"HTTP 429 from {self.base_url}{path}"
-                retry_after = _retry_after_s(resp.headers.get("Retry-After"))
+                retry_after = retry_after_s(resp.headers.get("Retry-After"))
                 continue
             if code >= 500:
                 reason, detail = "server_error", f"HTTP {code} from {self.base_url}{path}"
@@ -255,7 +255,7 @@ class GsvProvider:
         log.warning("giving up on %s after %d attempts: %s", path, self.retries + 1, reason)
         raise FetchError(reason, f"{detail} (after {self.retries + 1} attempts)")
 
-    def _backoff(self, attempt: int, retry_after: float | None) -> float:
+    def backoff_delay(self, attempt: int, retry_after: float | None = None) -> float:
         """Exponential backoff with jitter in [0.5, 1] x base x 2^(attempt-1); Retry-After wins when longer."""
         base = min(self.max_backoff_s, self.backoff_s * 2 ** (attempt - 1))
         delay = base * (0.5 + 0.5 * self._rng.random())
@@ -264,7 +264,7 @@ class GsvProvider:
         return delay
 
 
-def _retry_after_s(value: str | None) -> float | None:
+def retry_after_s(value: str | None) -> float | None:
     """Retry-After as seconds (delta-seconds or an HTTP date)."""
     if not value:
         return None
