@@ -91,9 +91,9 @@ def prefect_api(home: Path | None = None) -> Iterator[PrefectApi]:
 
 def _flush_prefect_logs() -> None:
     """Send buffered run logs to the API before the embedded server stops."""
-    from prefect.logging.handlers import APILogHandler
+    from prefect.logging.handlers import APILogWorker
 
-    APILogHandler.flush()
+    APILogWorker.drain_all(timeout=5)
 
 
 @dataclass

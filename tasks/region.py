@@ -48,6 +48,8 @@ class RegionSpec:
         folder = Path(region)
         if not (folder / "city.json").is_file():
             raise InputError(f"region '{region}' is neither {', '.join(BUILTIN_LAYOUTS)} nor a sim city folder")
+        if box is not None:
+            raise InputError("--bbox applies to --osm and the built-in OSM regions, not a sim city folder")
         return cls(name=folder.resolve().name, region=str(folder.resolve()), bbox=box, imagery=imagery)
 
     def to_dict(self) -> dict[str, Any]:
@@ -65,18 +67,14 @@ class RegionSpec:
 
 @lru_cache(maxsize=4)
 def _city(spec_key: str):
-    from spotter.sim.city import SimCity, crop_map, load_region
+    from spotter.sim.city import BUILTIN_LAYOUTS, SimCity, load_region
 
     spec = RegionSpec.from_dict(json.loads(spec_key))
     if spec.osm is not None:
         return None
-    if spec.bbox is None:
-        return load_region(spec.region)
-    if spec.region == "helsinki":
-        return SimCity.build("helsinki", seed=0, bbox=spec.bbox)
-    city = load_region(spec.region)
-    city.map = crop_map(city.map, spec.bbox)
-    return city
+    if spec.region in BUILTIN_LAYOUTS:
+        return SimCity.build(spec.region, seed=0, bbox=spec.bbox)
+    return load_region(spec.region)
 
 
 def load_city(spec: RegionSpec):
