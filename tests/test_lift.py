@@ -176,3 +176,17 @@ def test_depthmap_from_folder_and_model(tmp_path):
         get_lifter("depthmap", cfg, folder=tmp_path).lift(LiftView(missing, feats), [])
     with pytest.raises(InputError, match="lifting 'depthmap' needs exactly one of a depth folder or a depth model"):
         get_lifter("depthmap", cfg)
+
+
+def test_sim_lifter_uses_crop_depth_and_drops_sky():
+    crop = make_crop((E0, N0, 2.5), 0.0)
+    crop.depth = np.full((240, 320), np.inf, np.float32)
+    crop.depth[100:, :] = 12.0
+    feats = Features(np.array([[160.0, 150.0], [160.0, 20.0]]), np.zeros((2, 4), np.float32), np.ones(2))
+    out = get_lifter("sim", SpotterConfig()).lift(LiftView(crop, feats), [])
+    np.testing.assert_array_equal(out.valid, [True, False])
+    np.testing.assert_allclose(out.xyz[0], [E0, N0 + 12.0, 2.5 - 12.0 * 30 / 160])
+    assert out.conf[0] == pytest.approx(1 - 12 / 80) and out.conf[1] == 0
+    crop.depth = None
+    with pytest.raises(InputError, match="lifting 'sim' needs crops with depth"):
+        get_lifter("sim", SpotterConfig()).lift(LiftView(crop, feats), [])
