@@ -73,8 +73,7 @@ def load_osm(
     roads = _street_graph(graph, epsg)
     buildings, skipped = _buildings(features, epsg, default_height_m)
     source = MapSource(name=path.name, sha256=file_sha256(path), date=date)
-    log.info("loaded %s: %d street edges, %d buildings, skipped %s", path.name, roads.number_of_edges(),
-             len(buildings), skipped)  # fmt: skip
+    log.info("loaded %s: %d streets, %d buildings, skipped %s", path.name, len(roads.edges), len(buildings), skipped)
     return MapData(epsg=epsg, buildings=buildings, roads=roads, source=source, skipped=skipped)
 
 
@@ -212,10 +211,13 @@ def _read_pbf(path: Path, highways: frozenset[str], network: str, bbox):
         simplify_kwargs={"edge_attrs_differ": None}, progress=False,
     )  # fmt: skip
     rows = _rows_from_pyrosm(buildings) if buildings is not None else []
-    stamps = [int(t) for frame in (edges, buildings) if frame is not None and "timestamp" in frame for t in
-              frame["timestamp"].dropna()]  # fmt: skip
+    stamps = [int(frame["timestamp"].max()) for frame in (edges, buildings) if _has_times(frame)]
     date = _iso(max(stamps)) if stamps else ""
     return graph, rows, date
+
+
+def _has_times(frame) -> bool:
+    return frame is not None and "timestamp" in frame and frame["timestamp"].notna().any()
 
 
 def _xml_date(root: ET.Element) -> str:

@@ -51,7 +51,11 @@ def tile_graph(map: MapData, tile_key: TileKey, halo_m: float) -> TileGraph:
     edge_list = list(g.edges)
     lines = [g.edges[u, v].get("geometry") or _straight(g, u, v) for u, v in edge_list]
     hits = sorted(shapely.STRtree(lines).query(area, predicate="intersects").tolist()) if lines else []
-    inside = {k for k, d in g.nodes(data=True) if area.covers(shapely.Point(d["x"], d["y"]))}
+    ids = list(g.nodes)
+    xy = np.array([(g.nodes[k]["x"], g.nodes[k]["y"]) for k in ids], dtype=np.float64).reshape(-1, 2)
+    x0, y0, x1, y1 = area.bounds
+    mask = (xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1)
+    inside = {ids[i] for i in np.flatnonzero(mask)}
     chosen = {edge_list[i]: float(g.edges[edge_list[i]].get("length", lines[i].length)) for i in hits}
     nodes = sorted(inside | {k for e in chosen for k in e}, key=str)
     index = {k: i for i, k in enumerate(nodes)}
