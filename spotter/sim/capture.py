@@ -61,7 +61,7 @@ class StreetViewSim:
         self.parked_cars = parked_cars
         rng = np.random.default_rng([seed, 31337])
         panos: list[Pano] = []
-        self.edges = sorted(city.map.roads.edges(data=True), key=lambda e: (str(e[0]), str(e[1])))
+        self.edges = sorted(city.map.roads.edges(data=True), key=lambda e: tuple(sorted((str(e[0]), str(e[1])))))
         self._edge_cars: dict[tuple[int, str], list[Occluder]] = {}
         for ei, (_, _, d) in enumerate(self.edges):
             line = d["geometry"]
