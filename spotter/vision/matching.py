@@ -71,6 +71,7 @@ def _xfeat_weights(weights_path: str | Path | None, search_path: Sequence[str] |
 
 def _wheel_weights(file_name: str, backend: str) -> Callable[[str | Path | None, Sequence[str] | None], dict]:
     def load(weights_path: str | Path | None, search_path: Sequence[str] | None) -> dict[str, Any]:
+        """The user's file when given, else the wheel's `file_name`."""
         from spotter.vision.features.lightglue_weights import lightglue_wheel_file
 
         return load_state_dict(weights_path or lightglue_wheel_file(file_name, backend, search_path))
@@ -164,6 +165,7 @@ class LightGlueMatcher:
                 raise InputError(f"keypoints lie outside their {size[0]}x{size[1]} image (sizes are width, height)")
 
         def side(f: Features, size: tuple[int, int]) -> dict[str, torch.Tensor]:
+            """One image's entry of LightGlue's input dict (batch of one)."""
             return {
                 "keypoints": torch.from_numpy(np.asarray(f.keypoints, np.float32))[None],
                 "descriptors": torch.from_numpy(np.asarray(f.descriptors, np.float32))[None],

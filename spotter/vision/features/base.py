@@ -20,6 +20,7 @@ class Features:
         return len(self.keypoints)
 
     def subset(self, idx: np.ndarray) -> Features:
+        """The features at `idx` (indices or a boolean mask)."""
         return Features(self.keypoints[idx], self.descriptors[idx], self.scores[idx])
 
 
@@ -36,6 +37,8 @@ class Matches:
 
 
 class LocalFeatureExtractor(Protocol):
+    """A named detector+descriptor producing `dim`-D L2-normalised descriptors."""
+
     name: str
     dim: int
 
@@ -45,6 +48,8 @@ class LocalFeatureExtractor(Protocol):
 
 
 class Matcher(Protocol):
+    """A named matcher between two Features sets."""
+
     name: str
 
     def match(self, f0: Features, f1: Features, size0: tuple[int, int], size1: tuple[int, int]) -> Matches:

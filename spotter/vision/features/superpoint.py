@@ -47,6 +47,7 @@ def superpoint_net() -> Any:
             self.convDb = nn.Conv2d(c5, d1, 1)
 
         def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            """Grayscale [B,1,H,W] in [0,1] (H, W multiples of 8) -> (keypoint logits, raw descriptors)."""
             for a, b in ((self.conv1a, self.conv1b), (self.conv2a, self.conv2b), (self.conv3a, self.conv3b)):
                 x = self.pool(self.relu(b(self.relu(a(x)))))
             x = self.relu(self.conv4b(self.relu(self.conv4a(x))))

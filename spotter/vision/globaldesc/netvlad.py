@@ -48,6 +48,7 @@ def netvlad_net(clusters: int = 64, pca_dim: int | None = None) -> Any:
             self.centroids = nn.Parameter(torch.rand(k, dim))
 
         def forward(self, x: torch.Tensor) -> torch.Tensor:
+            """[B,D,H,W] features -> [B,K*D] intra- and L2-normalised VLAD."""
             b, d = x.shape[:2]
             x = F.normalize(x, dim=1)
             soft = F.softmax(self.conv(x).view(b, -1, x.shape[2] * x.shape[3]), dim=1)  # [B,K,HW]
@@ -57,6 +58,8 @@ def netvlad_net(clusters: int = 64, pca_dim: int | None = None) -> Any:
             return F.normalize(vlad.reshape(b, -1), dim=1)
 
     class NetVlad(nn.Module):
+        """ImageNet-normalised VGG16 conv5_3 -> NetVLAD pooling -> optional whitening PCA (1x1 conv) + L2."""
+
         def __init__(self) -> None:
             super().__init__()
             self.encoder = nn.Sequential(*layers)
@@ -67,6 +70,7 @@ def netvlad_net(clusters: int = 64, pca_dim: int | None = None) -> Any:
             self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
         def forward(self, image: torch.Tensor) -> torch.Tensor:
+            """RGB [B,3,H,W] in [0,1] -> [B, dim] global vectors of unit norm."""
             v = self.pool(self.encoder((image - self.mean) / self.std))
             if pca_dim is not None:
                 v = F.normalize(self.WPCA(v[..., None, None]).flatten(1), dim=1)

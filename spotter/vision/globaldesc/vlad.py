@@ -62,6 +62,7 @@ class VladCodebook:
 
     @property
     def k(self) -> int:
+        """Number of clusters."""
         return int(self.centroids.shape[0])
 
     @property
