@@ -271,3 +271,44 @@ def test_key_resolution(world, monkeypatch):
         assert isinstance(prov, GsvProvider) and prov.base_url == server.url
         assert prov.fetch(vps[0]).pano_id
         assert all(r.key_valid for r in server.log)
+
+
+def test_redacting_filter_on_a_handler():
+    import io
+
+    from spotter.secrets import RedactingFilter, register
+
+    register(KEY)
+    stream = io.StringIO()
+    handler = logging.StreamHandler(stream)
+    handler.addFilter(RedactingFilter())
+    logger = logging.Logger("spotter.test.filter")  # a private logger: only this handler sees the records
+    logger.addHandler(handler)
+    try:
+        raise RuntimeError(f"GET /x?key={KEY} failed")
+    except RuntimeError:
+        logger.exception("request %s failed with key %s", "/x", KEY)
+    text = stream.getvalue()
+    assert "request /x failed with key ***" in text and "RuntimeError: GET /x?key=*** failed" in text
+    assert KEY not in text
+
+
+@pytest.mark.slow
+def test_key_from_a_prefect_secret_block(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("SPOTTER_GSV_KEY", "GOOGLE_MAPS_API_KEY")}
+    env.update(PREFECT_HOME=str(tmp_path / "prefect"), PREFECT_SERVER_ANALYTICS_ENABLED="false")
+    env.pop("PREFECT_API_URL", None)
+    code = (
+        "from prefect.blocks.system import Secret\n"
+        "Secret(value='block-key-0042').save('spotter-gsv-key', overwrite=True)\n"
+        "from spotter.imagery.gsv import resolve_key\n"
+        "key = resolve_key(None)\n"
+        "print(repr(key), key.reveal() == 'block-key-0042')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "Secret('***') True"
