@@ -14,6 +14,7 @@ from prefect import flow, get_run_logger
 
 from catalog.folder import Catalog
 from catalog.stale import RegionExpectation, StaleTile, find_stale
+from flows.build_region import build_region, task_runner
 from spotter.config import SpotterConfig
 from tasks.region import RegionSpec, load_map
 
@@ -53,8 +54,6 @@ def refresh_stale(
     workers: int = 2,
 ) -> dict[str, Any]:
     """Rebuild exactly the stale tiles, region by region; returns {stale: {tile: reasons}, builds: [...]}."""
-    from flows.build_region import build_region, task_runner
-
     logger = get_run_logger()
     cat = Catalog.open(catalog_dir)
     stale = find_stale_tiles(catalog_dir, max_age_days, config_path, newer_imagery)

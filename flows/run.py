@@ -10,7 +10,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from catalog.folder import Catalog
+from flows.build_region import build_region, task_runner
 from flows.progress import BuildProgress, progress_listener
+from flows.refresh import refresh_stale
 from flows.runtime import dask_cluster, prefect_api
 from spotter.config import SpotterConfig
 from tasks.region import RegionSpec
@@ -26,9 +29,6 @@ def run_build(
     on_progress: Callable[[BuildProgress], None] | None = None,
 ) -> dict[str, Any]:
     """Build a region into `catalog_dir`; `on_start(prefect_ui, dask_dashboard)` is told the addresses."""
-    from catalog.folder import Catalog
-    from flows.build_region import build_region, task_runner
-
     cat = Catalog.create(catalog_dir)
     with prefect_api() as api, dask_cluster(workers, dask_address, _scratch(cat.root)) as cluster:
         if on_start:
@@ -49,9 +49,6 @@ def run_refresh(
     on_progress: Callable[[BuildProgress], None] | None = None,
 ) -> dict[str, Any]:
     """Rebuild the stale tiles of `catalog_dir` (see flows.refresh)."""
-    from catalog.folder import Catalog
-    from flows.refresh import refresh_stale
-
     cat = Catalog.open(catalog_dir)
     with prefect_api() as api, dask_cluster(workers, dask_address, _scratch(cat.root)) as cluster:
         if on_start:

@@ -1,0 +1,84 @@
+"""Build throughput on this machine: tiles/min and viewpoints/s of `build_region` with 1 and 2 Dask workers.
+
+Not a test. Each run builds the same small simulator region into a fresh catalog (the codebook is trained
+once beforehand and reused, so only the per-tile work is timed) and prints a JSON line per worker count
+and the speed-up. Run: .venv/bin/python benchmarks/bench_build.py [--region eixample] [--workers 1 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+from catalog.folder import Catalog
+from flows.run import run_build
+from spotter.config import SpotterConfig
+from tasks.region import RegionSpec
+
+BENCH_CONFIG = {
+    "sampling": {"spacing_m": 60.0, "views_segment": 2, "views_intersection": 4},
+    "imagery": {"width": 320, "height": 240},
+    "features": {"db_max_keypoints": 512},
+    "global_desc": {"clusters": 16, "pca_dim": 0, "codebook_samples": 8000, "codebook_images": 12},
+    "tiles": {"size_m": 150.0},
+}
+
+
+def timed_build(spec: RegionSpec, cfg: SpotterConfig, seed_catalog: Path, workers: int) -> dict:
+    """Copy the catalog holding only the codebook, build every tile, and time the per-tile phase."""
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "cat"
+        shutil.copytree(seed_catalog, root)
+        marks: dict[str, float] = {}
+
+        def on_progress(p) -> None:
+            marks.setdefault("first", time.perf_counter())
+            marks["last"] = time.perf_counter()
+
+        start = time.perf_counter()
+        summary = run_build(spec, root, cfg, workers=workers, on_progress=on_progress)
+        total = time.perf_counter() - start
+        tiles_s = marks["last"] - marks["first"]
+        n_tiles = len(summary["built"])
+        return {
+            "workers": workers,
+            "tiles": n_tiles,
+            "viewpoints": summary["viewpoints"],
+            "tile_phase_s": round(tiles_s, 2),
+            "total_s": round(total, 2),
+            "tiles_per_min": round(60.0 * n_tiles / tiles_s, 2),
+            "viewpoints_per_s": round(summary["viewpoints"] / tiles_s, 2),
+            "failed": len(summary["failed"]),
+            "catalog_ok": Catalog(root).verify() == [],
+        }
+
+
+def main() -> None:
+    """Train the codebook once, then time full builds for each worker count."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--region", default="eixample")
+    parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    args = parser.parse_args()
+    spec = RegionSpec.make(args.region, None, None, "sim")
+    cfg = SpotterConfig().override(BENCH_CONFIG)
+    with tempfile.TemporaryDirectory() as tmp:
+        seed = Path(tmp) / "seed"
+        run_build(spec, seed, cfg, workers=2)  # trains and stores the codebook
+        cat = Catalog(seed)
+        for path in cat.tiles_dir.iterdir():
+            path.unlink()
+        (cat.root / "catalog.parquet").unlink()
+        results = [timed_build(spec, cfg, seed, w) for w in args.workers]
+    for r in results:
+        print(json.dumps(r))
+    if len(results) > 1:
+        base = results[0]["viewpoints_per_s"]
+        print(json.dumps({"speedup": {r["workers"]: round(r["viewpoints_per_s"] / base, 2) for r in results}}))
+
+
+if __name__ == "__main__":
+    main()
