@@ -36,6 +36,7 @@ def timed_build(spec: RegionSpec, cfg: SpotterConfig, seed_catalog: Path, worker
         marks: dict[str, float] = {}
 
         def on_progress(p) -> None:
+            """Time of the first and the latest progress report."""
             marks.setdefault("first", time.perf_counter())
             marks["last"] = time.perf_counter()
 

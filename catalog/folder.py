@@ -74,26 +74,32 @@ class Catalog:
 
     @property
     def json_path(self) -> Path:
+        """catalog.json: version, regions, history."""
         return self.root / "catalog.json"
 
     @property
     def parquet_path(self) -> Path:
+        """catalog.parquet: the GeoParquet tile records."""
         return self.root / "catalog.parquet"
 
     @property
     def lock_path(self) -> Path:
+        """The lock file every writer holds while it changes the catalog."""
         return self.root / ".catalog.lock"
 
     @property
     def tiles_dir(self) -> Path:
+        """Published tiles only."""
         return self.root / "tiles"
 
     @property
     def staging_dir(self) -> Path:
+        """Tiles being built; publish moves them into tiles/."""
         return self.root / "staging"
 
     @property
     def codebooks_dir(self) -> Path:
+        """VLAD codebooks, one .npz per id."""
         return self.root / "codebooks"
 
     def tile_path(self, tile_id: str) -> Path:
@@ -105,6 +111,7 @@ class Catalog:
         return self.staging_dir / f"{TileKey.parse(tile_id).id}.{token}.zarr.zip"
 
     def codebook_path(self, codebook_id: str) -> Path:
+        """Where a codebook lives; the id is checked so it cannot name another folder."""
         if not codebook_id or not all(c.isalnum() or c in "-_." for c in codebook_id) or ".." in codebook_id:
             raise InputError(f"not a codebook id: '{codebook_id}'")
         return self.codebooks_dir / f"{codebook_id}.npz"
@@ -116,6 +123,7 @@ class Catalog:
 
     @property
     def version(self) -> int:
+        """The current catalog version (incremented by every publish)."""
         return int(self.info()["version"])
 
     def records(self) -> list[TileRecord]:
@@ -132,6 +140,7 @@ class Catalog:
         raise InputError(f"tile {tile_id} is not in the catalog {self.root}")
 
     def region(self, name: str) -> dict[str, Any]:
+        """A region's entry in catalog.json; an unknown name is bad input."""
         regions = self.info()["regions"]
         if name not in regions:
             raise InputError(f"region '{name}' is not in the catalog {self.root}")

@@ -40,6 +40,7 @@ class TileRecord:
     version: int = 0  # catalog version at which this tile was published
 
     def to_dict(self) -> dict[str, Any]:
+        """The record as a plain dict (the Arrow row)."""
         return dataclasses.asdict(self)
 
     def summary(self) -> dict[str, Any]:

@@ -24,6 +24,7 @@ class BuildProgress:
 
     @property
     def viewpoints_per_s(self) -> float:
+        """Viewpoints built per second since the build started."""
         elapsed = time.monotonic() - self.started
         return self.viewpoints / elapsed if elapsed > 0 else 0.0
 

@@ -53,15 +53,18 @@ class RegionSpec:
         return cls(name=folder.resolve().name, region=str(folder.resolve()), bbox=box, imagery=imagery)
 
     def to_dict(self) -> dict[str, Any]:
+        """The spec as JSON-able values (bbox as a list)."""
         d = asdict(self)
         d["bbox"] = list(self.bbox) if self.bbox else None
         return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> RegionSpec:
+        """The inverse of `to_dict`."""
         return cls(**{**d, "bbox": tuple(d["bbox"]) if d.get("bbox") else None})
 
     def key(self) -> str:
+        """A canonical JSON string of the spec (the per-process cache key)."""
         return json.dumps(self.to_dict(), sort_keys=True)
 
 

@@ -26,10 +26,12 @@ def _live_progress():
     tasks: dict[str, int] = {}
 
     def on_start(prefect_ui: str, dashboard: str) -> None:
+        """Print where the Prefect UI and the Dask dashboard are."""
         console.print(f"Prefect UI: {prefect_ui}")
         console.print(f"Dask dashboard: {dashboard}")
 
     def on_progress(p) -> None:
+        """Advance the bar for the region the report is about."""
         if p.region not in tasks:
             tasks[p.region] = bar.add_task(f"tiles {p.region}", total=p.tiles_total, status="")
         status = (

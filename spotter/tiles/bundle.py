@@ -178,6 +178,7 @@ class BundleSource:
         return int(self.manifest["bundle_version"])
 
     def tile_ids(self) -> list[str]:
+        """Ids of the tiles in the bundle."""
         return sorted(self.manifest.get("tiles", {}))
 
     def _member(self, name: str) -> bytes:
@@ -196,16 +197,19 @@ class BundleSource:
         return self._member(tile_member(tile_id))
 
     def tile_header(self, tile_id: str) -> dict[str, Any]:
+        """The tile's attributes, read from its member bytes."""
         from spotter.tiles.store import read_tile_header
 
         return read_tile_header(self._tile_bytes(tile_id))
 
     def read_tile(self, tile_id: str) -> TileData:
+        """Load one tile from its member bytes (checksum checked again)."""
         from spotter.tiles.store import read_tile
 
         return read_tile(self._tile_bytes(tile_id))
 
     def codebook_bytes(self, codebook_id: str) -> bytes:
+        """The .npz content of a codebook in the bundle."""
         return self._member(codebook_member(codebook_id))
 
     def catalog_bytes(self) -> bytes:
@@ -213,6 +217,7 @@ class BundleSource:
         return self._member("catalog.parquet")
 
     def close(self) -> None:
+        """Close the bundle file."""
         self._zip.close()
 
     def __enter__(self) -> BundleSource:

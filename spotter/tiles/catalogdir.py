@@ -42,6 +42,7 @@ class CatalogDirSource:
         return int(self.info["version"])
 
     def tile_ids(self) -> list[str]:
+        """Ids of the published tiles."""
         return sorted(self._records)
 
     def _tile_path(self, tile_id: str) -> Path:
@@ -60,16 +61,19 @@ class CatalogDirSource:
         return data
 
     def tile_header(self, tile_id: str) -> dict[str, Any]:
+        """The tile's attributes, from the file's root metadata only."""
         from spotter.tiles.store import read_tile_header
 
         return read_tile_header(self._tile_path(tile_id))
 
     def read_tile(self, tile_id: str) -> TileData:
+        """Load one tile after checking its bytes against the catalog's sha256."""
         from spotter.tiles.store import read_tile
 
         return read_tile(self._tile_bytes(tile_id))
 
     def codebook_bytes(self, codebook_id: str) -> bytes:
+        """The .npz content of a codebook in codebooks/."""
         if not codebook_id or not all(c.isalnum() or c in "-_." for c in codebook_id) or ".." in codebook_id:
             raise InputError(f"not a codebook id: '{codebook_id}'")
         path = self.root / "codebooks" / f"{codebook_id}.npz"
