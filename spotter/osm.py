@@ -26,6 +26,7 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, MultiPolygon, Polygon, box
 from shapely.geometry.base import BaseGeometry
+from shapely.ops import substring
 
 from spotter.errors import InputError
 from spotter.geo import Projector, parse_bbox, utm_epsg_for
@@ -37,6 +38,7 @@ LEVEL_HEIGHT_M = 3.0
 ROOF_ALLOWANCE_M = 1.0
 DEFAULT_HEIGHT_M = 10.0
 MIN_FOOTPRINT_M2 = 1.0
+SAME_STREET_M = 2.0  # parallel edges closer than this (Hausdorff) are one street's two directions
 
 _DRIVE = {
     "motorway", "motorway_link", "trunk", "trunk_link", "primary", "primary_link", "secondary",
@@ -159,7 +161,61 @@ def _read_xml(path: Path, highways: frozenset[str], network: str, bbox):
     if root.tag != "osm":
         raise InputError(f"{path.name}: not an OSM XML file (root element <{root.tag}>)")
     date = _xml_date(root)
-    # osmnx.graph_from_xml turns every way into a street: keep only the wanted streets before it reads the file.
+    incomplete = _drop_missing_refs(root)
+    with tempfile.TemporaryDirectory(prefix="spotter-osm-") as tmp:
+        complete = Path(tmp) / "complete.osm"
+        tree.write(complete, encoding="utf-8", xml_declaration=True)
+        try:
+            features = ox.features_from_xml(complete, tags={"building": True})
+        except ox._errors.InsufficientResponseError:
+            features = None
+        if not _keep_streets(root, highways):
+            raise InputError(f"{path.name}: no {network} roads in the file")
+        streets = Path(tmp) / "streets.osm"
+        tree.write(streets, encoding="utf-8", xml_declaration=True)
+        graph = ox.graph_from_xml(streets, bidirectional=True, simplify=True, retain_all=True)
+    if bbox is not None:
+        graph = _clip_graph(graph, bbox)
+    if graph.number_of_edges() == 0:
+        raise InputError(f"{path.name}: no {network} roads inside the bbox")
+    rows = _rows_from_osmnx(features) if features is not None else []
+    if bbox is not None:
+        rows = _clip_rows(rows, bbox)
+    rows += [{"id": eid, "geometry": None, "tags": {}, "skip": reason} for eid, reason in incomplete]
+    return graph, rows, date
+
+
+def _drop_missing_refs(root: ET.Element) -> list[tuple[str, str]]:
+    """Clipped extracts name nodes they do not hold (osmnx fails on those): streets lose the missing
+    nodes (a street keeps >= 2 of them or goes), buildings with a missing corner go. Returns the
+    (element id, reason) of the buildings that cannot be built, incomplete multipolygons included."""
+    present = {nd.get("id") for nd in root.iter("node")}
+    dropped = []
+    for way in root.findall("way"):
+        refs = way.findall("nd")
+        missing = [nd for nd in refs if nd.get("ref") not in present]
+        if not missing:
+            continue
+        is_building = any(t.get("k") == "building" for t in way.findall("tag"))
+        if is_building or len(refs) - len(missing) < 2:
+            root.remove(way)
+            if is_building:
+                dropped.append((f"way/{way.get('id')}", "missing_nodes"))
+            continue
+        for nd in missing:
+            way.remove(nd)
+    ways = {way.get("id") for way in root.iter("way")}
+    for rel in root.findall("relation"):
+        is_building = any(t.get("k") == "building" for t in rel.findall("tag"))
+        outers = [m for m in rel.findall("member") if m.get("type") == "way" and m.get("role") in ("outer", "")]
+        if is_building and not any(m.get("ref") in ways for m in outers):
+            root.remove(rel)
+            dropped.append((f"relation/{rel.get('id')}", "missing_members"))
+    return dropped
+
+
+def _keep_streets(root: ET.Element, highways: frozenset[str]) -> bool:
+    """Strip the tree to the wanted streets and their nodes (osmnx.graph_from_xml makes every way a street)."""
     used: set[str] = set()
     for way in root.findall("way"):
         tags = {t.get("k"): t.get("v") for t in way.findall("tag")}
@@ -169,24 +225,7 @@ def _read_xml(path: Path, highways: frozenset[str], network: str, bbox):
             root.remove(way)
     for el in root.findall("relation") + [nd for nd in root.findall("node") if nd.get("id") not in used]:
         root.remove(el)
-    if not used:
-        raise InputError(f"{path.name}: no {network} roads in the file")
-    with tempfile.TemporaryDirectory(prefix="spotter-osm-") as tmp:
-        streets = Path(tmp) / "streets.osm"
-        tree.write(streets, encoding="utf-8", xml_declaration=True)
-        graph = ox.graph_from_xml(streets, bidirectional=True, simplify=True, retain_all=True)
-    if bbox is not None:
-        graph = _clip_graph(graph, bbox)
-    if graph.number_of_edges() == 0:
-        raise InputError(f"{path.name}: no {network} roads inside the bbox")
-    try:
-        features = ox.features_from_xml(path, tags={"building": True})
-    except ox._errors.InsufficientResponseError:
-        return graph, [], date
-    rows = _rows_from_osmnx(features)
-    if bbox is not None:
-        rows = _clip_rows(rows, bbox)
-    return graph, rows, date
+    return bool(used)
 
 
 def _read_pbf(path: Path, highways: frozenset[str], network: str, bbox):
@@ -289,7 +328,8 @@ def _project(geom: BaseGeometry, proj: Projector) -> BaseGeometry:
 
 
 def _street_graph(graph: nx.MultiDiGraph, epsg: int) -> nx.Graph:
-    """Directed lon/lat multigraph -> undirected UTM graph; two-way and parallel edges merged (shortest kept)."""
+    """Directed lon/lat multigraph -> undirected UTM graph: the two directions of a street merged, a second
+    street between the same two nodes kept by a node at its midpoint (node id 'u~v~k')."""
     proj = Projector(epsg)
     ids = list(graph.nodes)
     lon = np.array([graph.nodes[k]["x"] for k in ids], float)
@@ -298,25 +338,44 @@ def _street_graph(graph: nx.MultiDiGraph, epsg: int) -> nx.Graph:
     out = nx.Graph()
     for k, e, n in zip(ids, np.atleast_1d(east), np.atleast_1d(north), strict=True):
         out.add_node(str(k), x=float(e), y=float(n))
-    merged = 0
+    merged = split = 0
+    streets: dict[tuple[str, str], list[LineString]] = {}  # the distinct geometries seen per node pair
     for u, v, d in graph.edges(data=True):
         su, sv = str(u), str(v)
-        start, end = (out.nodes[su]["x"], out.nodes[su]["y"]), (out.nodes[sv]["x"], out.nodes[sv]["y"])
+        start = (out.nodes[su]["x"], out.nodes[su]["y"])
         geom = d.get("geometry")
-        line = _project(geom, proj) if geom is not None else LineString([start, end])
-        if np.hypot(*np.subtract(line.coords[0], start)) > np.hypot(*np.subtract(line.coords[-1], start)):
+        line = _project(geom, proj) if geom is not None else LineString([start, _node_xy(out, sv)])
+        if math.dist(line.coords[0], start) > math.dist(line.coords[-1], start):
             line = line.reverse()
         if su > sv:
             su, sv, line = sv, su, line.reverse()
-        if out.has_edge(su, sv):
+        attrs = {"highway": _one_highway(d.get("highway")), "name": _one_name(d.get("name"))}
+        seen = streets.setdefault((su, sv), [])
+        if any(line.hausdorff_distance(other) <= SAME_STREET_M for other in seen):  # one street's two directions
             merged += 1
-            if out.edges[su, sv]["length"] <= line.length:
-                continue
-        out.add_edge(su, sv, geometry=line, highway=_one_highway(d.get("highway")), length=float(line.length),
-                     name=_one_name(d.get("name")))  # fmt: skip
+            continue
+        seen.append(line)
+        if len(seen) == 1:
+            _add_street(out, su, sv, line, attrs)
+            continue
+        # a different street between the same two nodes: a simple graph keeps it by splitting it in two
+        split += 1
+        mid_id = f"{su}~{sv}~{split}"
+        mid = line.interpolate(0.5, normalized=True)
+        out.add_node(mid_id, x=float(mid.x), y=float(mid.y))
+        _add_street(out, su, mid_id, substring(line, 0.0, 0.5, normalized=True), attrs)
+        _add_street(out, mid_id, sv, substring(line, 0.5, 1.0, normalized=True), attrs)
     out.remove_nodes_from([k for k in list(out.nodes) if out.degree(k) == 0])
-    log.debug("street graph: merged %d two-way/parallel edges", merged)
+    log.debug("street graph: merged %d two-way edges, split %d parallel streets", merged, split)
     return out
+
+
+def _node_xy(g: nx.Graph, k: str) -> tuple[float, float]:
+    return g.nodes[k]["x"], g.nodes[k]["y"]
+
+
+def _add_street(g: nx.Graph, u: str, v: str, line: LineString, attrs: dict[str, str]) -> None:
+    g.add_edge(u, v, geometry=line, length=float(line.length), **attrs)
 
 
 def _one_highway(value: Any) -> str:
@@ -339,6 +398,9 @@ def _buildings(rows: list[dict[str, Any]], epsg: int, default_height_m: float) -
     buildings: list[Building] = []
     skipped: dict[str, int] = {}
     for row in rows:
+        if "skip" in row:
+            skipped[row["skip"]] = skipped.get(row["skip"], 0) + 1
+            continue
         geom = row["geometry"]
         if geom is None or geom.is_empty or geom.geom_type in ("Point", "MultiPoint"):
             skipped["not_polygon"] = skipped.get("not_polygon", 0) + 1

@@ -10,6 +10,7 @@ import networkx as nx
 import numpy as np
 import pytest
 from pyproj import Geod
+from shapely.geometry import Point
 
 from spotter.errors import InputError
 from spotter.geo import Projector
@@ -173,3 +174,35 @@ def test_helsinki_extract(helsinki):
         assert {tuple(np.round([g.nodes[k]["x"], g.nodes[k]["y"]], 6)) for k in (u, v)} == ends
     x0, y0, x1, y1 = m.bounds()
     assert 385000 < x0 < x1 < 388000 and 6670000 < y0 < y1 < 6674000
+
+
+def test_clipped_extract_with_missing_nodes_and_members(tmp_path):
+    clipped = SMALL.read_text().replace(
+        "</osm>",
+        """  <way id="700"><nd ref="9991"/><nd ref="9992"/><nd ref="9993"/><nd ref="9991"/>
+    <tag k="building" v="yes"/></way>
+  <way id="701"><nd ref="201"/><nd ref="9995"/><nd ref="203"/><nd ref="201"/><tag k="building" v="yes"/></way>
+  <relation id="800"><member type="way" ref="8888" role="outer"/>
+    <tag k="type" v="multipolygon"/><tag k="building" v="yes"/></relation>
+  <way id="104"><nd ref="3"/><nd ref="9994"/><tag k="highway" v="residential"/></way>
+  <way id="105"><nd ref="7"/><nd ref="9996"/><nd ref="3"/><tag k="highway" v="residential"/></way>
+</osm>""",
+    )
+    path = tmp_path / "clipped.osm"
+    path.write_text(clipped)
+    m = load_osm(path)
+    assert m.skipped == {"invalid_geometry": 1, "missing_nodes": 2, "missing_members": 1}
+    assert len(m.buildings) == 7
+    # way 104 keeps one node and goes; way 105 loses its middle node and joins 7 to 3, which closes the
+    # block 2-3-7-5: simplified, that is a second street between 2 and 5, kept by a midpoint node
+    g = m.roads
+    assert sorted(tuple(sorted(e)) for e in g.edges) == [
+        ("1", "2"), ("2", "2~5~1"), ("2", "4"), ("2", "5"), ("2~5~1", "5"), ("5", "6"),
+    ]  # fmt: skip
+    assert g.edges["2", "5"]["highway"] == "tertiary"
+    loop = g.edges["2", "2~5~1"]["length"] + g.edges["2~5~1", "5"]["length"]
+    assert loop == pytest.approx(166.5 + 111.3 + 166.5, abs=1.0)
+    proj = Projector(m.epsg)
+    corner = Point(*(float(c) for c in proj.to_utm(60.1700, 24.9440)))
+    halves = [g.edges["2", "2~5~1"]["geometry"], g.edges["2~5~1", "5"]["geometry"]]
+    assert min(h.distance(corner) for h in halves) < 1e-6
