@@ -178,40 +178,61 @@ class Renderer:
         facing = (rel * self.wall_normal).sum(1) > 1e-6
         t = np.clip((rel * self.wall_dir).sum(1), 0, self.wall_len)
         dist = np.linalg.norm(C[:2] - (self.p0 + self.wall_dir * t[:, None]), axis=1)
-        fwd = tgt.R[2, :2]
-        ahead = np.maximum((self.p0 - C[:2]) @ fwd, (self.p1 - C[:2]) @ fwd) > -1.0
-        order = np.flatnonzero(facing & ahead & (dist < self.far))
-        order = order[np.argsort(dist[order])]  # front to back: later pieces fail the depth test early
+        walls = np.flatnonzero(facing & (dist < self.far))
+        walls = walls[np.argsort(dist[walls], kind="stable")]  # front to back: hidden pieces fail the depth test
+        # split walls into pieces of at most piece_m (own bbox and level of detail each), then cull them all at once
+        piece_len = np.maximum(self.piece_m, 0.5 * dist[walls])  # far walls need fewer pieces: LOD varies little
+        n_pieces = np.maximum(1, np.ceil(self.wall_len[walls] / piece_len).astype(int))
+        pw = np.repeat(walls, n_pieces)
+        k = np.arange(len(pw)) - np.repeat(np.cumsum(n_pieces) - n_pieces, n_pieces)
+        n_of = np.repeat(n_pieces, n_pieces)
+        s0 = self.wall_len[pw] * k / n_of
+        s1 = self.wall_len[pw] * (k + 1) / n_of
+        a = self.p0[pw] + self.wall_dir[pw] * s0[:, None]
+        b = self.p0[pw] + self.wall_dir[pw] * s1[:, None]
+        keep = self._in_frustum(tgt, a, b, self.wall_height[pw])
+        pw, s0, s1 = pw[keep], s0[keep], s1[keep]
+        mid = np.c_[(a[keep] + b[keep]) / 2, self.wall_height[pw] / 2] - C
+        z_mid = mid @ tgt.R[2]
+        f = float(tgt.K[0, 0])
+        levels = np.clip(np.floor(np.log2(np.maximum(self.ppm * np.maximum(z_mid, 0.5) / (1.3 * f), 1.0))), 0, 4)
         rng = np.random.default_rng(app.seed)
         shadow_frac = rng.uniform(0.0, 0.7, len(self.wall_height))
-        f = float(tgt.K[0, 0])
-        for w in order:
-            normals.append(np.array([self.wall_normal[w, 0], self.wall_normal[w, 1], 0.0]))
-            shadow_h.append(float(shadow_frac[w] * self.wall_height[w]) if app.shadow_strength > 0 else 0.0)
-            sid = len(normals) - 1
+        surface: dict[int, int] = {}
+        for w, s0_, s1_, lv in zip(pw.tolist(), s0.tolist(), s1.tolist(), levels.astype(int).tolist(), strict=True):
+            normal = np.array([self.wall_normal[w, 0], self.wall_normal[w, 1], 0.0])
+            if w not in surface:
+                normals.append(normal)
+                shadow_h.append(float(shadow_frac[w] * self.wall_height[w]) if app.shadow_strength > 0 else 0.0)
+                surface[w] = len(normals) - 1
             length, height = float(self.wall_len[w]), float(self.wall_height[w])
-            n_pieces = max(1, int(np.ceil(length / self.piece_m)))
-            top0 = np.array([self.p0[w, 0], self.p0[w, 1], height])
             along = np.array([self.wall_dir[w, 0], self.wall_dir[w, 1], 0.0])
-            for k in range(n_pieces):
-                s0, s1 = length * k / n_pieces, length * (k + 1) / n_pieces
-                mid = top0 + along * (s0 + s1) / 2 - np.array([0, 0, height / 2])
-                z_mid = float((mid - C) @ tgt.R[2])
-                if z_mid < -self.piece_m:
-                    continue
-                level = int(np.clip(np.floor(np.log2(max(self.ppm * max(z_mid, 0.5) / (1.3 * f), 1.0))), 0, 4))
-                tw = max(2, int(round(length * self.ppm / 2**level)))
-                c0 = int(np.floor(s0 / length * tw))
-                c1 = min(tw, int(np.ceil(s1 / length * tw)) + 1)
-                top_left = top0 + along * (length * c0 / tw)
-                right = along * (length * (c1 - c0) / tw)
+            tw = max(2, int(round(length * self.ppm / 2**lv)))
+            c0 = int(s0_ / length * tw)
+            c1 = min(tw, int(np.ceil(s1_ / length * tw)) + 1)
+            top_left = np.array([self.p0[w, 0], self.p0[w, 1], height]) + along * (length * c0 / tw)
+            right = along * (length * (c1 - c0) / tw)
 
-                def texture(w=int(w), level=level, c0=c0, c1=c1):
-                    return self.wall_texture(w, level)[:, c0:c1]
+            def texture(w=w, level=lv, c0=c0, c1=c1):
+                return self.wall_texture(w, level)[:, c0:c1]
 
-                self._draw_quad(
-                    tgt, top_left, right, np.array([0.0, 0.0, -height]), texture, int(self.wall_building[w]), sid
-                )
+            self._draw_quad(tgt, top_left, right, np.array([0.0, 0.0, -height]), texture,
+                            int(self.wall_building[w]), surface[w], normal=-normal)  # fmt: skip
+
+    def _in_frustum(self, tgt: _Target, p0: np.ndarray, p1: np.ndarray, h: np.ndarray) -> np.ndarray:
+        """Vectorised culling of vertical rectangles (ground segment p0-p1, height h): False when wholly
+        behind the near plane, or wholly in front of it and off one side of the image."""
+        zero = np.zeros(len(p0))
+        corners = np.stack([np.c_[p0, zero], np.c_[p1, zero], np.c_[p1, h], np.c_[p0, h]], 1) - tgt.C
+        cam = corners @ tgt.R.T
+        z = cam[:, :, 2]
+        behind = (z <= self.near).all(1)
+        front = (z > self.near).all(1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = tgt.K[0, 0] * cam[:, :, 0] / z + tgt.K[0, 2]
+            v = tgt.K[1, 1] * cam[:, :, 1] / z + tgt.K[1, 2]
+        off = (u < 0).all(1) | (u > tgt.width).all(1) | (v < 0).all(1) | (v > tgt.height).all(1)
+        return ~behind & ~(front & off)
 
     def _draw_quad(
         self,
@@ -223,6 +244,7 @@ class Renderer:
         instance: int,
         surface: int,
         z_range: tuple[float, float] | None = None,
+        normal: np.ndarray | None = None,
     ) -> None:
         """Warp one textured plane rectangle into the target with a per-pixel depth test.
 
@@ -246,7 +268,7 @@ class Renderer:
         bx0, by0, bx1, by1 = max(bx0, 0), max(by0, 0), min(bx1, tgt.width), min(by1, tgt.height)
         if bx1 <= bx0 or by1 <= by0:
             return
-        n_world = np.cross(right, down)
+        n_world = np.cross(right, down) if normal is None else normal  # any scale: only n/d enters 1/z
         n_cam = R @ n_world
         d = float(n_world @ (top_left - C))
         if abs(d) < 1e-9:
@@ -288,31 +310,33 @@ class Renderer:
         """Sky gradient, Lambert shading with ambient light, and cast-shadow bands on the lower facades."""
         H, W = tgt.height, tgt.width
         K, R = tgt.K, tgt.R
-        us = (np.arange(W, dtype=np.float32) - K[0, 2]) / K[0, 0]
-        vs = (np.arange(H, dtype=np.float32) - K[1, 2]) / K[1, 1]
-        ray_z = R[0, 2] * us[None, :] + R[1, 2] * vs[:, None] + R[2, 2]  # world up-component of each pixel ray
-        ray_n = np.sqrt(
-            (R[0, 0] * us[None, :] + R[1, 0] * vs[:, None] + R[2, 0]) ** 2
-            + (R[0, 1] * us[None, :] + R[1, 1] * vs[:, None] + R[2, 1]) ** 2
-            + ray_z**2
-        )
-        elev = np.clip(ray_z / ray_n, 0, 1)[:, :, None]
+        # the sky gradient is smooth: evaluate the ray elevation on a coarse grid and upsample
+        gw, gh = max(2, W // 8), max(2, H // 8)
+        us = ((np.arange(gw, dtype=np.float32) + 0.5) * (W / gw) - 0.5 - K[0, 2]) / K[0, 0]
+        vs = ((np.arange(gh, dtype=np.float32) + 0.5) * (H / gh) - 0.5 - K[1, 2]) / K[1, 1]
+        rays = np.stack(np.broadcast_arrays(us[None, :], vs[:, None], np.ones((1, 1), np.float32)), -1) @ R
+        elev = np.clip(rays[..., 2] / np.linalg.norm(rays, axis=-1), 0, 1).astype(np.float32)
+        elev = cv2.resize(np.sqrt(elev), (W, H), interpolation=cv2.INTER_LINEAR)[:, :, None]
         top, hor = np.asarray(app.sky_top, np.float32), np.asarray(app.sky_horizon, np.float32)
-        sky = hor + (top - hor) * np.sqrt(elev)
-        out = tgt.rgb.astype(np.float32)
         surf = tgt.surface
         hit = surf >= 0
-        if len(normals):
-            lam = np.clip(normals @ app.sun, 0, None)
-            factor = (app.ambient + app.diffuse * lam).astype(np.float32)
-            f = factor[np.maximum(surf, 0)]
-            if app.shadow_strength > 0:
-                height = tgt.C[2] + np.where(np.isfinite(depth), depth, 0) * ray_z
-                band = shadow_h[np.maximum(surf, 0)]
-                shadowed = hit & (band > 0) & (height < band)
-                lit_only = app.diffuse * lam[np.maximum(surf, 0)] * app.shadow_strength
-                f = np.where(shadowed, f - lit_only, f)
-            out *= f[:, :, None]
+        sky = hor + (top - hor) * elev
+        if not len(normals):
+            return np.broadcast_to(sky, (H, W, 3)).astype(np.float32)
+        lam = np.clip(normals @ app.sun, 0, None)
+        factor = (app.ambient + app.diffuse * lam).astype(np.float32)
+        idx = np.maximum(surf, 0)
+        f = np.take(factor, idx)  # full-frame gathers: faster than boolean fancy indexing
+        if app.shadow_strength > 0:
+            us_f = (np.arange(W, dtype=np.float32) - K[0, 2]) / K[0, 0]
+            vs_f = (np.arange(H, dtype=np.float32) - K[1, 2]) / K[1, 1]
+            ray_z = R[0, 2] * us_f[None, :] + R[1, 2] * vs_f[:, None] + np.float32(R[2, 2])
+            height = tgt.C[2] + np.where(hit, depth, 0) * ray_z  # world height of each surface point
+            band = np.take(shadow_h.astype(np.float32), idx)
+            shadowed = hit & (band > 0) & (height < band)
+            f = np.where(shadowed, f - np.take((app.diffuse * lam * app.shadow_strength).astype(np.float32), idx), f)
+        out = tgt.rgb.astype(np.float32)
+        out *= f[:, :, None]
         return np.where(hit[:, :, None], out, sky)
 
 
