@@ -312,3 +312,18 @@ def test_key_from_a_prefect_secret_block(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=240)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().splitlines()[-1] == "Secret('***') True"
+
+
+def test_threads_share_one_provider(world, tmp_path):
+    from concurrent.futures import ThreadPoolExecutor
+
+    city, sim, vps = world
+    with serve_streetview(sim, faults=Faults(error_every=5)) as server:
+        prov = _provider(server, city, tmp_path, retries=4)
+        with ThreadPoolExecutor(3) as pool:
+            crops = list(pool.map(prov.fetch, vps))
+        paid = len(server.log)
+    assert [c.viewpoint.id for c in crops] == [v.id for v in vps]
+    assert all(c.image.shape == (120, 160, 3) for c in crops)
+    assert prov.stats.requests == paid and prov.stats.retries.get("server_error", 0) == paid // 5
+    assert len(list(tmp_path.rglob("*.jpg"))) == len(vps)

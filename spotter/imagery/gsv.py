@@ -109,11 +109,20 @@ class TokenBucket:
 
 @dataclasses.dataclass
 class FetchStats:
-    """Counters a build reports: paid requests, cache hits, retries by reason."""
+    """Counters a build reports: paid requests, cache hits, retries by reason (safe to bump from threads)."""
 
     requests: int = 0
     cache_hits: int = 0
     retries: dict[str, int] = dataclasses.field(default_factory=dict)
+    _lock: threading.Lock = dataclasses.field(default_factory=threading.Lock, repr=False, compare=False)
+
+    def count(self, what: str, reason: str = "") -> None:
+        """Add one to `requests`, `cache_hits` or (with a reason) `retries[reason]`."""
+        with self._lock:
+            if what == "retries":
+                self.retries[reason] = self.retries.get(reason, 0) + 1
+            else:
+                setattr(self, what, getattr(self, what) + 1)
 
 
 class GsvProvider:
@@ -153,7 +162,8 @@ class GsvProvider:
         self.max_backoff_s = float(max_backoff_s)
         self._sleep = sleep
         self._bucket = TokenBucket(rate_per_s, sleep=sleep)
-        self._session = session or requests.Session()
+        self._shared_session = session
+        self._local = threading.local()  # one requests.Session per thread: Sessions are not thread-safe
         self._rng = random.Random(seed)
         self._proj = Projector(self.epsg)
         self.stats = FetchStats()
@@ -192,7 +202,7 @@ class GsvProvider:
         params = {"location": f"{float(lat):.7f},{float(lng):.7f}", "radius": str(self.radius_m), "source": self.source}
         record = self.cache.get_json(METADATA_PATH, params) if self.cache is not None else None
         if record is not None:
-            self.stats.cache_hits += 1
+            self.stats.count("cache_hits")
         else:
             body = self._request(METADATA_PATH, params, _metadata_problem).json()
             record = _metadata_record(body)
@@ -207,7 +217,7 @@ class GsvProvider:
             return None
         body = self.cache.get_bytes(path, params, "jpg")
         if body is not None and _image_problem_bytes(body) is None:
-            self.stats.cache_hits += 1
+            self.stats.count("cache_hits")
             return body
         return None
 
@@ -219,13 +229,13 @@ class GsvProvider:
         reason, detail, retry_after = "server_error", "", None
         for attempt in range(self.retries + 1):
             if attempt:
-                self.stats.retries[reason] = self.stats.retries.get(reason, 0) + 1
+                self.stats.count("retries", reason)
                 self._sleep(self.backoff_delay(attempt, retry_after))
             retry_after = None
             self._bucket.acquire()
-            self.stats.requests += 1
+            self.stats.count("requests")
             try:
-                resp = self._session.get(url, params={**params, "key": self._key.reveal()}, timeout=self.timeout_s)
+                resp = self._session().get(url, params={**params, "key": self._key.reveal()}, timeout=self.timeout_s)
             except requests.Timeout:
                 reason, detail = "timeout", f"no answer from {self.base_url}{path} within {self.timeout_s:g} s"
                 continue
@@ -254,6 +264,13 @@ class GsvProvider:
                 raise FetchError("denied", detail)
         log.warning("giving up on %s after %d attempts: %s", path, self.retries + 1, reason)
         raise FetchError(reason, f"{detail} (after {self.retries + 1} attempts)")
+
+    def _session(self) -> requests.Session:
+        if self._shared_session is not None:
+            return self._shared_session
+        if not hasattr(self._local, "session"):
+            self._local.session = requests.Session()
+        return self._local.session
 
     def backoff_delay(self, attempt: int, retry_after: float | None = None) -> float:
         """Exponential backoff with jitter in [0.5, 1] x base x 2^(attempt-1); Retry-After wins when longer."""
