@@ -69,10 +69,10 @@ def test_metadata_snaps_to_the_pano_then_fetches_the_crop(world, tmp_path):
     )  # fmt: skip
     assert np.allclose(crop.camera.pose.C, [pano.easting, pano.northing, 2.5], atol=1e-6)
     assert crop.camera.K == Intrinsics.from_fov(160, 120, 90.0)
-    assert crop.camera.pose.heading_deg == pytest.approx(vp.heading_deg)
     assert [r.path for r in log] == [METADATA_PATH, IMAGE_PATH] and all(r.key_valid for r in log)
     assert log[1].params["pano"] == pano.pano_id and log[1].params["size"] == "160x120"
     assert float(log[1].params["heading"]) == pytest.approx(vp.heading_deg, abs=0.005)
+    assert crop.camera.pose.heading_deg == pytest.approx(float(log[1].params["heading"]), abs=1e-9)
     assert float(log[1].params["pitch"]) == 10.0 and float(log[1].params["fov"]) == 90.0
     # the image is the simulator's render of that pano (JPEG quality 90 over the wire)
     render, _ = sim.render_crop(pano.pano_id, float(log[1].params["heading"]), 10.0, 90.0, 160, 120)

@@ -172,7 +172,10 @@ class GsvProvider:
         return f"GsvProvider(epsg={self.epsg}, base_url={self.base_url!r}, key={self._key!r}, cache={self.cache!r})"
 
     def fetch(self, viewpoint: Viewpoint) -> Crop:
-        """Snap to the nearest pano, then fetch the crop by pano id; raises FetchError with a short reason."""
+        """Snap to the nearest pano, then fetch the crop by pano id; raises FetchError with a short reason.
+
+        The returned viewpoint carries the pano's position (its sample and tile ids stay those planned),
+        and the camera uses the heading/pitch/fov exactly as sent (rounded to 0.01 degrees)."""
         meta = self.metadata(viewpoint)
         lat, lng = meta["lat"], meta["lng"]
         e, n = self._proj.to_utm(lat, lng)
@@ -190,10 +193,8 @@ class GsvProvider:
         rgb = _decode(body)  # checked: both the cached and the fresh body passed _image_problem_bytes
         h, w = rgb.shape[:2]
         snapped = dataclasses.replace(viewpoint, easting=e, northing=n)
-        camera = Camera(
-            Intrinsics.from_fov(w, h, viewpoint.fov_deg),
-            Pose.from_heading((e, n, CAMERA_HEIGHT_M), viewpoint.heading_deg, viewpoint.pitch_deg),
-        )
+        heading, pitch, fov = (float(params[k]) for k in ("heading", "pitch", "fov"))
+        camera = Camera(Intrinsics.from_fov(w, h, fov), Pose.from_heading((e, n, CAMERA_HEIGHT_M), heading, pitch))
         return Crop(snapped, rgb, camera, pano_id=meta["pano_id"], capture_date=meta.get("date", ""))
 
     def metadata(self, viewpoint: Viewpoint) -> dict[str, Any]:
