@@ -38,6 +38,7 @@ LEVEL_HEIGHT_M = 3.0
 ROOF_ALLOWANCE_M = 1.0
 DEFAULT_HEIGHT_M = 10.0
 MIN_FOOTPRINT_M2 = 1.0
+REPAIR_SLIVER_FRACTION = 0.1  # parts of a repaired outline smaller than this share of its largest part go
 SAME_STREET_M = 2.0  # parallel edges closer than this (Hausdorff) are one street's two directions
 
 _DRIVE = {
@@ -405,7 +406,7 @@ def _buildings(rows: list[dict[str, Any]], epsg: int, default_height_m: float) -
         if geom is None or geom.is_empty or geom.geom_type in ("Point", "MultiPoint"):
             skipped["not_polygon"] = skipped.get("not_polygon", 0) + 1
             continue
-        parts = _polygon_parts(_project(geom, proj))
+        parts = footprint_parts(_project(geom, proj))
         if not parts:
             skipped["invalid_geometry"] = skipped.get("invalid_geometry", 0) + 1
             continue
@@ -416,18 +417,24 @@ def _buildings(rows: list[dict[str, Any]], epsg: int, default_height_m: float) -
     return buildings, skipped
 
 
-def _polygon_parts(geom: BaseGeometry) -> list[Polygon]:
-    if not geom.is_valid:
-        geom = shapely.make_valid(geom)
+def footprint_parts(geom: BaseGeometry) -> list[Polygon]:
+    """Polygonal parts of a footprint, >= 1 m2; a repaired (self-intersecting) outline also loses its slivers."""
+    repaired = not geom.is_valid
+    polys = _polygons(shapely.make_valid(geom) if repaired else geom)
+    floor = MIN_FOOTPRINT_M2
+    if repaired and polys:
+        floor = max(floor, REPAIR_SLIVER_FRACTION * max(p.area for p in polys))
+    return [shapely.orient_polygons(p) for p in polys if p.area >= floor]
+
+
+def _polygons(geom: BaseGeometry) -> list[Polygon]:
     if isinstance(geom, Polygon):
-        polys = [geom]
-    elif isinstance(geom, MultiPolygon):
-        polys = list(geom.geoms)
-    elif geom.geom_type == "GeometryCollection":
-        polys = [p for g in geom.geoms for p in _polygon_parts(g)]
-    else:
-        polys = []
-    return [shapely.orient_polygons(p) for p in polys if p.area >= MIN_FOOTPRINT_M2]
+        return [geom]
+    if isinstance(geom, MultiPolygon):
+        return list(geom.geoms)
+    if geom.geom_type == "GeometryCollection":
+        return [p for g in geom.geoms for p in _polygons(g)]
+    return []
 
 
 def _content_sha256(roads: nx.Graph, buildings: list[Building]) -> str:

@@ -206,3 +206,18 @@ def test_clipped_extract_with_missing_nodes_and_members(tmp_path):
     corner = Point(*(float(c) for c in proj.to_utm(60.1700, 24.9440)))
     halves = [g.edges["2", "2~5~1"]["geometry"], g.edges["2~5~1", "5"]["geometry"]]
     assert min(h.distance(corner) for h in halves) < 1e-6
+
+
+def test_repaired_outline_loses_its_slivers_but_not_real_parts():
+    from shapely.geometry import MultiPolygon
+    from shapely.geometry import Polygon as P
+
+    from spotter.osm import footprint_parts
+
+    # self-intersecting: a 181.8 m2 lobe and a 1.8 m2 sliver (edges (0,0)-(20,2) and (20,0)-(0,20) cross)
+    parts = footprint_parts(P([(0, 0), (20, 2), (20, 0), (0, 20)]))
+    assert len(parts) == 1 and parts[0].area == pytest.approx(0.5 * 20 * 200 / 11, rel=1e-9)
+    # a valid multipolygon keeps every part of at least 1 m2
+    kept = footprint_parts(MultiPolygon([P([(0, 0), (10, 0), (10, 10), (0, 10)]), P([(20, 0), (23, 0), (23, 1)])]))
+    assert sorted(p.area for p in kept) == [1.5, 100.0]
+    assert footprint_parts(P([(0, 0), (1, 0), (2, 0), (0, 0)])) == []
