@@ -7,6 +7,7 @@ stopped at the end. Telemetry is off; Dask's scratch space goes under the given 
 
 from __future__ import annotations
 
+import logging
 import os
 import socket
 import subprocess
@@ -132,6 +133,7 @@ def dask_cluster(workers: int, address: str | None, scratch: Path) -> Iterator[D
         host="127.0.0.1",
         dashboard_address="127.0.0.1:0",
         local_directory=str(scratch),
+        silence_logs=logging.WARNING,
     )
     try:
         yield DaskCluster(cluster.scheduler_address, cluster.dashboard_link, workers)
