@@ -233,7 +233,8 @@ def _read_pbf(path: Path, highways: frozenset[str], network: str, bbox):
     import pyrosm
 
     try:
-        osm = pyrosm.OSM(str(path), bounding_box=list(bbox) if bbox else None, progress=False)
+        clip = list(bbox) if bbox else None  # complete_relations: buildings across the border keep all members
+        osm = pyrosm.OSM(str(path), bounding_box=clip, complete_relations=clip is not None, progress=False)
         nodes, edges = osm.get_network(network_type="all", nodes=True)
         buildings = osm.get_buildings()
     # pyrosm's reader raises assorted exception types on a corrupt or foreign file; all mean "unreadable".
