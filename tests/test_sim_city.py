@@ -16,18 +16,21 @@ from spotter.sim.layouts import eixample
 
 def test_eixample_blocks_are_113m_with_chamfers_on_a_133m_grid():
     plan = eixample(3, seed=0)
-
-    blocks = shapely.get_parts(shapely.unary_union(plan.footprints).buffer(0.5).buffer(-0.5))
-    assert len(blocks) == 9
-    for blk in blocks:
-        outer = shapely.Polygon(blk.exterior)
+    parts = shapely.get_parts(shapely.unary_union(plan.footprints).buffer(0.5).buffer(-0.5))
+    chamfer = 20.0 / np.sqrt(2.0)
+    full = [shapely.Polygon(p.exterior) for p in parts if shapely.Polygon(p.exterior).area > 10000]
+    assert len(full) == 9  # the 3 x 3 blocks inside the grid; the ring outside only lines the outer streets
+    for outer in full:
         rot = shapely.affinity.rotate(outer, -44.0, origin=(0, 0))
         x0, y0, x1, y1 = rot.bounds
         assert x1 - x0 == pytest.approx(113.0, abs=0.5) and y1 - y0 == pytest.approx(113.0, abs=0.5)
-        chamfer = 20.0 / np.sqrt(2.0)
         assert outer.area == pytest.approx(113.0**2 - 2 * chamfer**2, rel=0.01)  # four corners of chamfer²/2
     xs = sorted({round(float(shapely.affinity.rotate(s, -44.0, origin=(0, 0)).coords[0][0]), 1) for s in plan.streets})
     assert len(xs) == 4 and np.allclose(np.diff(xs), 133.0, atol=0.2)  # 113 m blocks + 20 m streets
+    streets = shapely.unary_union(plan.streets)
+    assert all(fp.distance(streets) >= 10.0 - 0.01 for fp in plan.footprints)  # 20 m wide streets stay clear
+    outer_ring = [fp for fp in plan.footprints if not any(fp.within(b.buffer(1.0)) for b in full)]
+    assert len(outer_ring) > 20 and all(fp.distance(streets) < 11.0 for fp in outer_ring)
 
 
 def test_procedural_cities_sit_in_barcelona_and_are_deterministic():

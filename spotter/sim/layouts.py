@@ -112,20 +112,27 @@ def eixample(blocks: int = 3, seed: int = 0) -> LayoutPlan:
     )
     footprints = []
     centre = (blocks - 1) / 2.0
-    for i in range(blocks):
-        for j in range(blocks):
-            cx, cy = (i - centre) * pitch, (j - centre) * pitch
-            block = shapely.affinity.translate(octagon, cx, cy)
-            for plot in subdivide_block(block, rng.uniform(20.0, 26.0), (12.0, 22.0), rng, corner_margin=12.0):
-                footprints.append(_rotate(plot, rotation))
     streets, classes = [], []
     lines = [(k - centre - 0.5) * pitch for k in range(blocks + 1)]
     for k, c in enumerate(lines):
         cls = "primary" if k == len(lines) // 2 else "residential"
         for a, b in zip(lines[:-1], lines[1:], strict=True):
-            streets.append(_rotate(LineString([(c, a), (c, b)]), rotation))
-            streets.append(_rotate(LineString([(a, c), (b, c)]), rotation))
+            streets.append(LineString([(c, a), (c, b)]))
+            streets.append(LineString([(a, c), (b, c)]))
             classes += [cls, cls]
+    network = shapely.unary_union(streets)
+    # blocks x blocks inside the street grid, plus the street-facing plots of the ring of blocks around it,
+    # so that the outer streets are lined on both sides like every other street
+    for i in range(-1, blocks + 1):
+        for j in range(-1, blocks + 1):
+            cx, cy = (i - centre) * pitch, (j - centre) * pitch
+            block = shapely.affinity.translate(octagon, cx, cy)
+            ring = not (0 <= i < blocks and 0 <= j < blocks)
+            for plot in subdivide_block(block, rng.uniform(20.0, 26.0), (12.0, 22.0), rng, corner_margin=12.0):
+                if ring and plot.distance(network) > street_m / 2 + 1.0:
+                    continue
+                footprints.append(_rotate(plot, rotation))
+    streets = [_rotate(s, rotation) for s in streets]
     return LayoutPlan(41.3915, 2.1610, footprints, streets, classes)
 
 
