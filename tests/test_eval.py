@@ -83,6 +83,18 @@ def test_evaluate_plot_draws_buildings_from_a_map(tmp_path, run_cli):
     assert r.code == 0, r.err
 
 
+def test_footprints_from_the_simulator_city_named_in_gt_json(tmp_path):
+    from spotter.eval.footprints import find_footprints
+    from spotter.sim.city import SimCity
+
+    city = SimCity.build("eixample", 0)
+    (tmp_path / "gt.csv").write_text("frame,t,lat,lon\n")
+    (tmp_path / "gt.json").write_text(json.dumps({"city": {"layout": "eixample", "seed": 0, "epsg": city.map.epsg}}))
+    polys = find_footprints(tmp_path / "gt.csv", city.map.epsg)
+    assert len(polys) == len(city.map.buildings)
+    assert find_footprints(tmp_path / "gt.csv", city.map.epsg + 1) is None
+
+
 def test_evaluate_errors_are_one_line(tmp_path, run_cli):
     pred, gt = write_files(tmp_path)
     r = run_cli("evaluate", "--pred", tmp_path / "nope.csv", "--gt", gt)

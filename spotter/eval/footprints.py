@@ -1,7 +1,7 @@
-"""Building footprints for the trajectory plot: the map folder (map.json) nearest the ground-truth file.
+"""Building footprints for the trajectory plot, found from the ground-truth file's surroundings.
 
-Looked up beside gt.csv and up to three folders above it, and in a `city` folder named by a JSON file beside
-gt.csv (the simulator records which city a sequence walks); no map found means a plot without buildings.
+First a map folder (map.json) beside gt.csv or up to three folders above it; else the simulator city named in a
+`gt.json` beside it (layout + seed, rebuilt deterministically). Nothing found means a plot without buildings.
 """
 
 from __future__ import annotations
@@ -12,27 +12,33 @@ from pathlib import Path
 MAX_PARENTS = 3
 
 
-def _candidates(gt_path: Path) -> list[Path]:
+def _from_map_folder(gt_path: Path, epsg: int) -> list | None:
+    from spotter.mapdata import MapData
+
     folder = gt_path.resolve().parent
-    out = []
-    for meta in sorted(folder.glob("*.json")):
-        try:
-            data = json.loads(meta.read_text())
-        except (OSError, json.JSONDecodeError):
-            continue
-        if isinstance(data, dict) and isinstance(data.get("city"), str):
-            city = Path(data["city"])
-            out.append(city if city.is_absolute() else folder / city)
-    out.extend([folder, *list(folder.parents)[:MAX_PARENTS]])
-    return out
+    for cand in [folder, *list(folder.parents)[:MAX_PARENTS]]:
+        if (cand / "map.json").is_file():
+            m = MapData.load(cand)
+            return [b.footprint for b in m.buildings] if m.epsg == epsg else None
+    return None
+
+
+def _from_sim_city(gt_path: Path, epsg: int) -> list | None:
+    meta = gt_path.resolve().parent / "gt.json"
+    try:
+        city = json.loads(meta.read_text()).get("city")
+    except (OSError, json.JSONDecodeError, AttributeError):
+        return None
+    if not isinstance(city, dict) or city.get("epsg") != epsg or not isinstance(city.get("layout"), str):
+        return None
+    from spotter.sim.city import SimCity
+
+    sim = SimCity.build(city["layout"], int(city.get("seed", 0)))
+    return [b.footprint for b in sim.map.buildings]
 
 
 def find_footprints(gt_path: str | Path, epsg: int) -> list | None:
-    """Footprint polygons (UTM, in `epsg`) of the first map folder found, or None."""
-    from spotter.mapdata import MapData
-
-    for folder in _candidates(Path(gt_path)):
-        if (folder / "map.json").is_file():
-            m = MapData.load(folder)
-            return [b.footprint for b in m.buildings] if m.epsg == epsg else None
-    return None
+    """Footprint polygons (UTM, in `epsg`) for the plot, or None when no map can be found."""
+    gt_path = Path(gt_path)
+    found = _from_map_folder(gt_path, epsg)
+    return found if found is not None else _from_sim_city(gt_path, epsg)
