@@ -126,6 +126,8 @@ def dask_cluster(workers: int, address: str | None, scratch: Path) -> Iterator[D
         return
     if workers < 1:
         raise InputError(f"--workers must be at least 1, got {workers}")
+    # Prefect's logging setup re-enables distributed's INFO chatter in this process; the bar owns the terminal.
+    logging.getLogger("distributed").setLevel(logging.WARNING)
     cluster = LocalCluster(
         n_workers=workers,
         threads_per_worker=1,
