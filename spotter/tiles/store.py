@@ -65,6 +65,8 @@ def write_tile(tile: TileData, path: Path, descriptor_dtype: str | None = None) 
         finally:
             store.close()
         digest = _sha256(tmp)
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())  # on disk before it becomes visible under its name
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
@@ -75,6 +77,13 @@ def write_tile(tile: TileData, path: Path, descriptor_dtype: str | None = None) 
 def read_tile(source: Path | bytes, dequantize: bool = True) -> TileData:
     """Load a tile from its file or from the file's bytes; int8 descriptors come back as float16 by default."""
     group = _open_group(source)
+    try:
+        return _read_group(group, dequantize)
+    finally:
+        group.store.close()
+
+
+def _read_group(group: zarr.Group, dequantize: bool) -> TileData:
     attrs = _checked_attrs(group)
     vp = group["viewpoints"]
     viewpoints = {name: _load(vp[name]) for name in VIEWPOINT_FIELDS}
