@@ -107,6 +107,8 @@ def read_sequence(folder: str | Path) -> Sequence:
             raise InputError(f"{where}: image is empty")
         if not image.is_file():
             raise InputError(f"{where}: image not found: {row['image'].strip()}")
+        if frames and t <= frames[-1].t:
+            raise InputError(f"{where}: t {t:g} is not after the previous t {frames[-1].t:g} (time must increase)")
         frames.append(Frame(row["frame"].strip(), t, image, _gps(row, where), _odo(row, where)))
     if not frames:
         raise InputError(f"{path}: no frames")
