@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import tempfile
 import time
@@ -53,8 +54,10 @@ def timed_build(spec: RegionSpec, cfg: SpotterConfig, seed_catalog: Path, worker
             "total_s": round(total, 2),
             "tiles_per_min": round(60.0 * n_tiles / tiles_s, 2),
             "viewpoints_per_s": round(summary["viewpoints"] / tiles_s, 2),
+            "cpu_s_per_viewpoint": round(sum(b["cpu_seconds"] for b in summary["built"]) / summary["viewpoints"], 3),
             "failed": len(summary["failed"]),
             "catalog_ok": Catalog(root).verify() == [],
+            "load_avg_1m": round(os.getloadavg()[0], 1),  # other users of the CPUs during the run
         }
 
 

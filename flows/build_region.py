@@ -95,7 +95,8 @@ def build_region(
             continue
         version = cat.publish([staged_from_summary(summary)])
         built.append({"tile_id": summary["tile_id"], "version": version, "viewpoints": summary["viewpoints"],
-                      "failures": summary["failures"], "seconds": summary["seconds"]})  # fmt: skip
+                      "failures": summary["failures"], "seconds": summary["seconds"],
+                      "cpu_seconds": summary["cpu_seconds"]})  # fmt: skip
         progress.tiles_done += 1
         progress.viewpoints += summary["viewpoints"]
         progress.viewpoint_failures += sum(summary["failures"].values())

@@ -41,12 +41,12 @@ def build_one_tile(
     tile_id: str, viewpoints: list[dict[str, Any]], spec: dict[str, Any], catalog_dir: str, config: dict[str, Any],
     codebook_id: str,
 ) -> dict[str, Any]:  # fmt: skip
-    """Build one tile into staging/ and return {tile_id, staging, record, failures, seconds} (no arrays)."""
+    """Build one tile into staging/; returns {tile_id, staging, record, viewpoints, failures, seconds, cpu_seconds}."""
     from spotter.pipeline import build_tile
     from spotter.tiles.store import write_tile
     from spotter.tiling import tile_graph
 
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     cfg = SpotterConfig.from_dict(config)
     region = RegionSpec.from_dict(spec)
     cat = Catalog(catalog_dir)
@@ -74,6 +74,7 @@ def build_one_tile(
         "viewpoints": len(vps),
         "failures": failures,
         "seconds": time.perf_counter() - start,
+        "cpu_seconds": time.process_time() - cpu_start,
     }
 
 
