@@ -16,8 +16,9 @@ from typing import Any
 
 import shapely
 
-from catalog.folder import Catalog, utc_now
+from catalog.folder import Catalog, sha256_file, utc_now
 from catalog.geoparquet import records_to_table
+from catalog.lock import file_lock
 from catalog.records import TileRecord
 from catalog.signing import load_private_key
 from spotter.errors import InputError
@@ -67,26 +68,39 @@ def write_bundle(
     since: int | None = None,
     sign_key: Path | None = None,
 ) -> dict[str, Any]:
-    """Pack `records` (filtered to those published after `since`) into the bundle `out`; returns the manifest."""
+    """Pack `records` (filtered to those published after `since`) into the bundle `out`; returns the manifest.
+
+    Holds the catalog lock while packing, so no publish changes a tile between its checksum and its copy;
+    the records are re-read under the lock (a tile republished since the selection goes in at its latest).
+    """
+    with file_lock(cat.lock_path):
+        current = {r.tile_id: r for r in cat.records()}
+        records = [current[r.tile_id] for r in records if r.tile_id in current]
+        return _write_locked(cat, records, Path(out), since, sign_key)
+
+
+def _write_locked(
+    cat: Catalog, records: list[TileRecord], out: Path, since: int | None, sign_key: Path | None
+) -> dict[str, Any]:
     if since is not None:
         records = [r for r in records if r.version > since]
     if not records:
         raise InputError("no tiles to bundle in that area" + (f" since version {since}" if since else ""))
     key = load_private_key(sign_key) if sign_key else None
-    members: dict[str, bytes] = {}
+    files: dict[str, Path] = {}  # tiles and codebooks are streamed from disk into the zip
     for rec in records:
-        data = cat.tile_path(rec.tile_id).read_bytes()
-        if hashlib.sha256(data).hexdigest() != rec.sha256:
+        path = cat.tile_path(rec.tile_id)
+        if sha256_file(path) != rec.sha256:
             raise InputError(f"tile {rec.tile_id} in the catalog does not match its checksum; not bundled")
-        members[tile_member(rec.tile_id)] = data
+        files[tile_member(rec.tile_id)] = path
     codebooks = sorted({r.codebook_id for r in records if r.codebook_id})
     for cb in codebooks:
-        members[codebook_member(cb)] = cat.codebook_path(cb).read_bytes()
+        files[codebook_member(cb)] = cat.codebook_path(cb)
     sink = io.BytesIO()
     import pyarrow.parquet as pq
 
     pq.write_table(records_to_table(records), sink)
-    members["catalog.parquet"] = sink.getvalue()
+    catalog_bytes = sink.getvalue()
     epsgs = sorted({r.epsg for r in records})
     manifest = {
         "format": BUNDLE_FORMAT,
@@ -104,12 +118,11 @@ def write_bundle(
             for r in records
         },
         "files": {
-            name: {"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)}
-            for name, data in sorted(members.items())
+            "catalog.parquet": {"sha256": hashlib.sha256(catalog_bytes).hexdigest(), "bytes": len(catalog_bytes)},
+            **{n: {"sha256": sha256_file(p), "bytes": p.stat().st_size} for n, p in sorted(files.items())},
         },
     }
     manifest_bytes = json.dumps(manifest, indent=1, sort_keys=True).encode()
-    out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
     try:
@@ -117,8 +130,9 @@ def write_bundle(
             zf.writestr(MANIFEST, manifest_bytes)
             if key is not None:
                 zf.writestr(SIGNATURE, key.sign(manifest_bytes))
-            for name, data in sorted(members.items()):
-                zf.writestr(name, data)
+            zf.writestr("catalog.parquet", catalog_bytes)
+            for name, path in sorted(files.items()):
+                zf.write(path, name)
         os.replace(tmp, out)
     except BaseException:
         tmp.unlink(missing_ok=True)

@@ -118,6 +118,18 @@ class BundleSource:
         except (*_ZIP_ERRORS, KeyError) as exc:
             raise InputError(f"bundle {self.path.name}: member {name} is unreadable (truncated?): {exc}") from None
 
+    def _stream_digest(self, name: str) -> tuple[int, str]:
+        """Size and sha256 of a member, read in 1 MiB blocks (a device need not hold a whole bundle in memory)."""
+        digest, size = hashlib.sha256(), 0
+        try:
+            with self._zip.open(name) as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    digest.update(block)
+                    size += len(block)
+        except (*_ZIP_ERRORS, KeyError) as exc:
+            raise InputError(f"bundle {self.path.name}: member {name} is unreadable (truncated?): {exc}") from None
+        return size, digest.hexdigest()
+
     def _check_signature(self, manifest_bytes: bytes, public_key: Any) -> None:
         if public_key is None:
             return
@@ -164,8 +176,8 @@ class BundleSource:
             extra = sorted(payload - set(files)) + sorted(set(files) - payload)
             raise InputError(f"bundle {self.path.name}: members and manifest differ: {', '.join(extra)}")
         for name, entry in files.items():
-            data = self._read_raw(name)
-            if len(data) != entry.get("bytes") or hashlib.sha256(data).hexdigest() != entry.get("sha256"):
+            size, digest = self._stream_digest(name)
+            if size != entry.get("bytes") or digest != entry.get("sha256"):
                 raise InputError(f"bundle {self.path.name}: checksum mismatch for {name}")
         for tid, entry in self.manifest.get("tiles", {}).items():
             if entry.get("file") != tile_member(tid) or tile_member(tid) not in files:
