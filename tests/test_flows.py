@@ -282,3 +282,14 @@ def test_prefect_yaml_entrypoints_are_flows_with_valid_crons():
             CronSchedule(cron=sched["cron"], timezone=sched["timezone"])
         names.add(dep["name"])
     assert names == {"nightly-refresh", "weekly-bundle", "build-region"}
+
+
+def test_empty_region_fails_before_any_server_starts(tmp_path, run_cli):
+    res = run_cli(
+        "build", "--region", "helsinki", "--bbox", "24.9001,60.1001,24.9002,60.1002", "--catalog", tmp_path / "c"
+    )
+    assert (
+        res.code == 2
+        and res.err.strip().splitlines()[-1] == "spotter: error: Helsinki.osm.pbf: no drive roads in the file"
+    )
+    assert "Prefect UI" not in res.err and not (tmp_path / "c").exists()
