@@ -16,6 +16,7 @@ import logging
 import math
 import re
 import tempfile
+import warnings
 import xml.etree.ElementTree as ET
 from datetime import UTC, datetime
 from pathlib import Path
@@ -235,8 +236,10 @@ def _read_pbf(path: Path, highways: frozenset[str], network: str, bbox):
     try:
         clip = list(bbox) if bbox else None  # complete_relations: buildings across the border keep all members
         osm = pyrosm.OSM(str(path), bounding_box=clip, complete_relations=clip is not None, progress=False)
-        nodes, edges = osm.get_network(network_type="all", nodes=True)
-        buildings = osm.get_buildings()
+        with warnings.catch_warnings():  # "Could not find any ..." for an empty area; reported below in one line
+            warnings.simplefilter("ignore", UserWarning)
+            nodes, edges = osm.get_network(network_type="all", nodes=True)
+            buildings = osm.get_buildings()
     # pyrosm's reader raises assorted exception types on a corrupt or foreign file; all mean "unreadable".
     except Exception as exc:  # noqa: BLE001
         raise InputError(f"{path.name}: not a readable OSM PBF file ({type(exc).__name__})") from None
