@@ -80,10 +80,10 @@ class Appearance:
         )
 
     def finish(self, rgb: np.ndarray) -> np.ndarray:
-        """Camera pipeline on a lit float RGB image: exposure, tint, gamma, blur, noise, JPEG -> uint8."""
-        img = rgb * (self.exposure * np.asarray(self.tint, np.float32))
-        if self.gamma != 1.0:
-            img = 255.0 * np.power(np.clip(img / 255.0, 0, 1), 1.0 / self.gamma)
+        """Camera pipeline on a lit uint8 RGB image: exposure, tint, gamma (one LUT), blur, noise, JPEG."""
+        x = np.arange(256, dtype=np.float64)[:, None] / 255.0
+        curve = np.clip(x * self.exposure * np.asarray(self.tint, float)[None, :], 0, 1) ** (1.0 / self.gamma)
+        img = cv2.LUT(np.ascontiguousarray(rgb), np.round(255 * curve).astype(np.uint8).reshape(1, 256, 3))
         if self.motion_blur_px >= 1.0:
             n = int(math.ceil(self.motion_blur_px)) * 2 + 1
             kernel = np.zeros((n, n), np.float32)
@@ -102,12 +102,15 @@ class Appearance:
             img = cv2.GaussianBlur(img, (0, 0), self.blur_sigma)
         if self.noise_sigma > 0:
             rng = np.random.default_rng(self.seed)
-            img = img + rng.normal(0, self.noise_sigma, img.shape).astype(np.float32)
-        out = np.clip(img, 0, 255).astype(np.uint8)
+            # drawn at half resolution: demosaicing and JPEG leave sensor noise correlated over ~2 px anyway
+            h, w = img.shape[:2]
+            half = rng.standard_normal(((h + 1) // 2, (w + 1) // 2, 3), dtype=np.float32)
+            noise = cv2.resize(half, (w, h), interpolation=cv2.INTER_NEAREST) * np.float32(self.noise_sigma)
+            img = cv2.add(img, noise, dtype=cv2.CV_8U)  # saturating add
         if self.jpeg_quality:
-            ok, buf = cv2.imencode(".jpg", out[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(self.jpeg_quality)])
-            out = cv2.imdecode(buf, cv2.IMREAD_COLOR)[:, :, ::-1].copy()
-        return out
+            ok, buf = cv2.imencode(".jpg", img[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(self.jpeg_quality)])
+            img = cv2.imdecode(buf, cv2.IMREAD_COLOR)[:, :, ::-1].copy()
+        return img
 
 
 NEUTRAL = Appearance()

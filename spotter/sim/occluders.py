@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
+
+from spotter.errors import InputError
 
 
 @dataclass(frozen=True)
@@ -106,36 +109,42 @@ def _axes(heading_deg: float) -> tuple[np.ndarray, np.ndarray]:
     return fwd, right
 
 
+@lru_cache(maxsize=1024)
+def occluder_textures(kind: str, length: float, width: float, height: float, seed: int) -> tuple[np.ndarray, ...]:
+    """The RGBA textures of an occluder, cached: a moving car keeps its look from frame to frame."""
+    rng = np.random.default_rng(seed)
+    if kind == "car":
+        palette = [[200, 200, 205], [30, 30, 35], [150, 20, 25], [40, 60, 120], [120, 125, 130], [230, 230, 225]]
+        colour = np.clip(np.asarray(palette[int(rng.integers(len(palette)))], float) + rng.normal(0, 8, 3), 0, 255)
+        side = _car_side(rng, length, height, colour)
+        roof = np.zeros((max(2, int(width * 10)), max(2, int(length * 10)), 4), np.uint8)
+        roof[:] = tuple(int(c * 0.85) for c in colour) + (255,)
+        roof[:, : roof.shape[1] // 4, 3] = 0  # the bonnet and boot sit lower than the roof: leave them open
+        roof[:, -roof.shape[1] // 5 :, 3] = 0
+        front, rear = _car_end(width, height, colour, True), _car_end(width, height, colour, False)
+        return side, side[:, ::-1].copy(), front, rear, roof
+    if kind not in _BILLBOARDS:
+        raise InputError(f"unknown occluder kind '{kind}' (car, person, tree)")
+    return (_BILLBOARDS[kind](rng, height, width),)
+
+
+_BILLBOARDS = {"person": _person, "tree": _tree}
+
+
 def occluder_quads(occ: Occluder) -> list[Quad]:
     """The planar pieces of one occluder, textured (world coordinates, z up from the ground)."""
-    rng = np.random.default_rng(occ.seed)
+    tex = occluder_textures(occ.kind, occ.length, occ.width, occ.height, occ.seed)
     fwd, right = _axes(occ.heading_deg)
     base = np.array([occ.x, occ.y, 0.0])
     up = np.array([0.0, 0.0, occ.height])
     if occ.kind == "car":
-        colour = rng.choice(
-            [[200, 200, 205], [30, 30, 35], [150, 20, 25], [40, 60, 120], [120, 125, 130], [230, 230, 225]]
-        ) + rng.normal(0, 8, 3)
-        colour = np.clip(colour, 0, 255)
         L, W = occ.length * fwd, occ.width * right
         c0 = base - L / 2 - W / 2  # rear-left corner on the ground
-        side = _car_side(rng, occ.length, occ.height, colour)
-        quads = [
-            Quad(c0 + W + up, L, -up, side),  # right side, rear to front
-            Quad(c0 + L + up, -L, -up, side[:, ::-1].copy()),  # left side, front to rear
-            Quad(c0 + L + W + up, -W, -up, _car_end(occ.width, occ.height, colour, True)),
-            Quad(c0 + up, W, -up, _car_end(occ.width, occ.height, colour, False)),
+        return [
+            Quad(c0 + W + up, L, -up, tex[0]),  # right side, rear to front
+            Quad(c0 + L + up, -L, -up, tex[1]),  # left side, front to rear
+            Quad(c0 + L + W + up, -W, -up, tex[2]),
+            Quad(c0 + up, W, -up, tex[3]),
+            Quad(c0 + W + up * 0.98, L, -W, tex[4]),
         ]
-        roof = np.zeros((int(occ.width * 10), int(occ.length * 10), 4), np.uint8)
-        roof[:] = tuple(int(c * 0.85) for c in colour) + (255,)
-        roof[:, : roof.shape[1] // 4, 3] = 0  # the bonnet and boot sit lower than the roof: leave them open
-        roof[:, -roof.shape[1] // 5 :, 3] = 0
-        quads.append(Quad(c0 + W + up * 0.98, L, -W, roof))
-        return quads
-    maker = _person if occ.kind == "person" else _tree
-    tex = maker(rng, occ.height, occ.width)
-    quads = []
-    for axis in (right, fwd):
-        half = axis * occ.width / 2
-        quads.append(Quad(base - half + up, 2 * half, -up, tex))
-    return quads
+    return [Quad(base - axis * occ.width / 2 + up, axis * occ.width, -up, tex[0]) for axis in (right, fwd)]

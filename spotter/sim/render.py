@@ -18,7 +18,7 @@ import numpy as np
 from spotter.camera import Camera
 from spotter.sim.appearance import NEUTRAL, Appearance
 from spotter.sim.city import SimCity
-from spotter.sim.occluders import Occluder, Quad, occluder_quads
+from spotter.sim.occluders import Occluder, occluder_quads
 from spotter.sim.textures import facade_texture, ground_texture
 
 SKY, GROUND = -1, -2
@@ -83,7 +83,11 @@ class Renderer:
         self.ground_extent, self.ground_ppm = ext, gppm
         self._cache: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
         self._cache_bytes, self._cache_limit = 0, int(cache_mb * 2**20)
-        self._occ_cache: dict[Occluder, list[Quad]] = {}
+
+    @property
+    def texture_cache(self) -> tuple[int, int]:
+        """(bytes, count) of the facade textures held in the cache."""
+        return self._cache_bytes, len(self._cache)
 
     def wall_texture(self, wall: int, level: int = 0) -> np.ndarray:
         """RGBA texture of a wall at level of detail `level` (ppm / 2**level pixels per metre), cached (LRU)."""
@@ -132,10 +136,7 @@ class Renderer:
         self._draw_ground(tgt, normals, shadow_h)
         self._draw_walls(tgt, normals, shadow_h, app)
         for k, occ in enumerate(occluders):
-            quads = self._occ_cache.get(occ)
-            if quads is None:
-                quads = self._occ_cache.setdefault(occ, occluder_quads(occ))
-            for q in quads:
+            for q in occluder_quads(occ):
                 n = np.cross(q.down, q.right)
                 n = n / max(np.linalg.norm(n), 1e-9)
                 if np.dot(n, C - (q.top_left - self.origin)) < 0:
@@ -316,13 +317,13 @@ class Renderer:
         vs = ((np.arange(gh, dtype=np.float32) + 0.5) * (H / gh) - 0.5 - K[1, 2]) / K[1, 1]
         rays = np.stack(np.broadcast_arrays(us[None, :], vs[:, None], np.ones((1, 1), np.float32)), -1) @ R
         elev = np.clip(rays[..., 2] / np.linalg.norm(rays, axis=-1), 0, 1).astype(np.float32)
-        elev = cv2.resize(np.sqrt(elev), (W, H), interpolation=cv2.INTER_LINEAR)[:, :, None]
         top, hor = np.asarray(app.sky_top, np.float32), np.asarray(app.sky_horizon, np.float32)
+        sky_small = np.clip(hor + (top - hor) * np.sqrt(elev)[:, :, None], 0, 255).astype(np.uint8)
+        sky = cv2.resize(sky_small, (W, H), interpolation=cv2.INTER_LINEAR)
         surf = tgt.surface
         hit = surf >= 0
-        sky = hor + (top - hor) * elev
         if not len(normals):
-            return np.broadcast_to(sky, (H, W, 3)).astype(np.float32)
+            return sky
         lam = np.clip(normals @ app.sun, 0, None)
         factor = (app.ambient + app.diffuse * lam).astype(np.float32)
         idx = np.maximum(surf, 0)
@@ -335,9 +336,9 @@ class Renderer:
             band = np.take(shadow_h.astype(np.float32), idx)
             shadowed = hit & (band > 0) & (height < band)
             f = np.where(shadowed, f - np.take((app.diffuse * lam * app.shadow_strength).astype(np.float32), idx), f)
-        out = tgt.rgb.astype(np.float32)
-        out *= f[:, :, None]
-        return np.where(hit[:, :, None], out, sky)
+        out = cv2.multiply(tgt.rgb, cv2.merge([f, f, f]), dtype=cv2.CV_8U)  # saturating, in one pass
+        np.copyto(out, sky, where=~hit[:, :, None])
+        return out
 
 
 def _party_walls(city: SimCity, p0: np.ndarray, p1: np.ndarray, normal: np.ndarray, building: np.ndarray) -> np.ndarray:
@@ -365,7 +366,7 @@ def _clip_near(cam: np.ndarray, near: float) -> np.ndarray:
         if ina != inb:
             t = (near - a[2]) / (b[2] - a[2])
             out.append(a + t * (b - a))
-    return np.asarray(out)
+    return np.asarray(out, float).reshape(-1, 3)
 
 
 def _clip_far(cam: np.ndarray, far: float) -> np.ndarray:
