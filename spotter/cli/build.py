@@ -62,7 +62,7 @@ def build(
 ) -> None:
     """Build the facade-landmark database of a region, tile by tile, and publish it in a catalog."""
     from flows.run import run_build
-    from tasks.region import RegionSpec
+    from tasks.region import RegionSpec, region_viewpoints
 
     spec = RegionSpec.make(region, str(osm) if osm else None, bbox, imagery)
     overrides: dict = {}
@@ -73,6 +73,8 @@ def build(
     if features is not None:
         overrides["features"] = {"backend": features}
     cfg = SpotterConfig.load(config, overrides)
+    # Bad or empty input (unparsable OSM, no roads, no viewpoints) fails here in one line, before any server starts.
+    region_viewpoints(spec, cfg, catalog / "cache" / "imagery")
     with _live_progress() as (on_start, on_progress):
         summary = run_build(spec, catalog, cfg, workers, dask_address, on_start, on_progress)
     _print_summary(summary)
