@@ -194,3 +194,17 @@ def test_odometry_is_rotated_scaled_and_recoverable_by_procrustes():
     assert S.sum() / (A**2).sum() == pytest.approx(truth.scale, rel=0.01)
     drifting, _ = simulate_odometry(OdometryModel(), t, xy, np.random.default_rng(4))
     assert not np.allclose(drifting[1:], odo[1:], atol=1e-3)
+
+
+@pytest.mark.slow
+def test_reported_sigma_column_tracks_realised_error_in_a_written_sequence(tmp_path):
+    oldtown = SimCity.build("oldtown", seed=0)
+    folders = write_sequences(oldtown, tmp_path, count=2, seconds=60.0, gps_sigma=5.0, seed=7, gps_hz=5.0,
+                              camera=QueryCamera(32, 18), occluders=False)  # fmt: skip
+    ratios, canyon = [], []
+    for folder in folders:
+        err, sigma = _errors(oldtown, folder)
+        ratios += list(err / sigma)
+        canyon += json.loads((folder / "gt.json").read_text())["multipath_intensity"]
+    assert 0.5 < np.median(ratios) < 2.0
+    assert max(canyon) > 0.0  # the walk passed through multipath zones

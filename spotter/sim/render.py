@@ -8,6 +8,7 @@ UTM coordinates are too large for float32 pixels maths.
 
 from __future__ import annotations
 
+import threading
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -59,7 +60,7 @@ class Renderer:
         piece_m: float = 8.0,
         near_m: float = 0.1,
         far_m: float = 400.0,
-        cache_mb: float = 512.0,
+        cache_mb: float = 384.0,
     ) -> None:
         self.city = city
         self.ppm, self.piece_m, self.near, self.far = ppm, piece_m, near_m, far_m
@@ -83,6 +84,7 @@ class Renderer:
         self.ground_extent, self.ground_ppm = ext, gppm
         self._cache: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
         self._cache_bytes, self._cache_limit = 0, int(cache_mb * 2**20)
+        self._lock = threading.Lock()
 
     @property
     def texture_cache(self) -> tuple[int, int]:
@@ -92,10 +94,11 @@ class Renderer:
     def wall_texture(self, wall: int, level: int = 0) -> np.ndarray:
         """RGBA texture of a wall at level of detail `level` (ppm / 2**level pixels per metre), cached (LRU)."""
         key = (wall, level)
-        tex = self._cache.get(key)
-        if tex is not None:
-            self._cache.move_to_end(key)
-            return tex
+        with self._lock:  # providers may render from several threads; the LRU cache is the shared state
+            tex = self._cache.get(key)
+            if tex is not None:
+                self._cache.move_to_end(key)
+                return tex
         b = int(self.wall_building[wall])
         tex = facade_texture(
             self.city.facades[b],
@@ -105,11 +108,13 @@ class Renderer:
             self.ppm / 2**level,
             blank=bool(self.party[wall]),
         )
-        self._cache[key] = tex
-        self._cache_bytes += tex.nbytes
-        while self._cache_bytes > self._cache_limit and len(self._cache) > 1:
-            _, old = self._cache.popitem(last=False)
-            self._cache_bytes -= old.nbytes
+        with self._lock:
+            if key not in self._cache:
+                self._cache[key] = tex
+                self._cache_bytes += tex.nbytes
+            while self._cache_bytes > self._cache_limit and len(self._cache) > 1:
+                _, old = self._cache.popitem(last=False)
+                self._cache_bytes -= old.nbytes
         return tex
 
     def render(
