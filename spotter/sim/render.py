@@ -141,6 +141,8 @@ class Renderer:
         self._draw_ground(tgt, normals, shadow_h)
         self._draw_walls(tgt, normals, shadow_h, app)
         for k, occ in enumerate(occluders):
+            if not self._may_see(tgt, occ):
+                continue
             for q in occluder_quads(occ):
                 n = np.cross(q.down, q.right)
                 n = n / max(np.linalg.norm(n), 1e-9)
@@ -153,6 +155,18 @@ class Renderer:
             depth = np.where(tgt.inv_z > 0, 1.0 / tgt.inv_z, np.inf).astype(np.float32)
         rgb = self._shade(tgt, depth, np.asarray(normals).reshape(-1, 3), np.asarray(shadow_h), app)
         return Render(app.finish(rgb), depth, tgt.instance, tgt.instance >= 0)
+
+    def _may_see(self, tgt: _Target, occ: Occluder) -> bool:
+        """Conservative frustum test of an occluder's bounding sphere (skips its quads when surely off-screen)."""
+        r = 0.5 * float(np.linalg.norm([occ.length, occ.width, occ.height]))
+        c = tgt.R @ (np.array([occ.x, occ.y, occ.height / 2]) - self.origin - tgt.C)
+        if c[2] + r < self.near:
+            return False
+        K = tgt.K
+        tan_x = max(K[0, 2], tgt.width - K[0, 2]) / K[0, 0]
+        tan_y = max(K[1, 2], tgt.height - K[1, 2]) / K[1, 1]
+        slack = r * float(np.hypot(1.0, max(tan_x, tan_y)))
+        return abs(c[0]) <= (c[2] * tan_x + slack) and abs(c[1]) <= (c[2] * tan_y + slack)
 
     def _draw_ground(self, tgt: _Target, normals: list, shadow_h: list) -> None:
         x0, y0, x1, y1 = self.ground_extent
