@@ -110,7 +110,10 @@ def sidewalk_walk(
     side = 1.0 if rng.random() < 0.5 else -1.0  # +1: left of the direction of travel
     walk_line = centre.offset_curve(side * offset_m, join_style="round")
     parts = sorted(shapely.get_parts(walk_line), key=lambda p: -p.length)
-    walk_line = parts[0] if parts and parts[0].length > s[-1] + 20.0 else centre
+    if not parts or parts[0].length < s[-1] + 20.0:  # the offset broke up (a U-turn): offset point by point
+        walk_line = _offset_pointwise(centre, side * offset_m)
+    else:
+        walk_line = parts[0]
     s0 = 10.0
     pts = np.array([walk_line.interpolate(s0 + si).coords[0] for si in s])
     centre_pts = np.array([centre.interpolate(centre.project(shapely.Point(p))).coords[0] for p in pts])
@@ -144,6 +147,17 @@ def sidewalk_walk(
     roll = 1.5 * np.sin(2 * math.pi * t * 0.9) + rng.normal(0, 0.3, n)
     z = cam.height_m + 0.025 * np.sin(2 * math.pi * 1.8 * t)
     return Walk(t, xy, heading, pitch, roll, z, centre, side)
+
+
+def _offset_pointwise(line: LineString, dist: float) -> LineString:
+    """A parallel line built point by point (metre steps) along the local left normal; `dist` < 0 goes right."""
+    out = []
+    for si in np.arange(0.0, line.length, 1.0):
+        a = np.asarray(line.interpolate(max(0.0, si - 1.0)).coords[0])
+        b = np.asarray(line.interpolate(min(line.length, si + 1.0)).coords[0])
+        tan = (b - a) / max(np.linalg.norm(b - a), 1e-9)
+        out.append(np.asarray(line.interpolate(si).coords[0]) + dist * np.array([-tan[1], tan[0]]))
+    return LineString(out)
 
 
 def street_occluders(mapdata: MapData, walk: Walk, rng: np.random.Generator) -> tuple[list[Occluder], list]:
