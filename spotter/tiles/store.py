@@ -11,8 +11,12 @@ import hashlib
 import io
 import json
 import os
+import struct
 import tempfile
 import zipfile
+import zlib
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +34,12 @@ DESCRIPTOR_DTYPES = ("float16", "int8")
 # Rows per chunk for the per-keypoint arrays; each array is then a single shard (one zip member).
 KEYPOINT_CHUNK_ROWS = 8192
 _NUMERIC_SHUFFLE = {1: "bitshuffle", 2: "shuffle", 4: "shuffle", 8: "shuffle"}
+# What a corrupt or truncated tile can raise inside zipfile, json, zarr (BaseZarrError is a ValueError) and the
+# codecs (Blosc raises RuntimeError/TypeError on bad frames); all of them mean "not a readable tile".
+_CORRUPT_TILE_ERRORS = (
+    zipfile.BadZipFile, EOFError, OSError, ValueError, TypeError, KeyError, IndexError, RuntimeError,
+    AttributeError, struct.error, zlib.error,
+)  # fmt: skip
 
 
 def tile_filename(tile_id: str) -> str:
@@ -75,7 +85,26 @@ def write_tile(tile: TileData, path: Path, descriptor_dtype: str | None = None) 
 
 
 def read_tile(source: Path | bytes, dequantize: bool = True) -> TileData:
-    """Load a tile from its file or from the file's bytes; int8 descriptors come back as float16 by default."""
+    """Load a tile from its file or from the file's bytes; int8 descriptors come back as float16 by default.
+
+    A corrupt or truncated tile is bad input: whatever zip, JSON, zarr or codec error it causes becomes InputError.
+    """
+    with _corrupt_is_input_error(source):
+        return _read_tile(source, dequantize)
+
+
+@contextmanager
+def _corrupt_is_input_error(source: Path | bytes) -> Iterator[None]:
+    try:
+        yield
+    except InputError:
+        raise
+    except _CORRUPT_TILE_ERRORS as exc:
+        what = "the tile bytes" if isinstance(source, bytes | bytearray) else str(source)
+        raise InputError(f"{what}: not a readable tile (corrupt or truncated: {type(exc).__name__})") from None
+
+
+def _read_tile(source: Path | bytes, dequantize: bool) -> TileData:
     group = _open_group(source)
     try:
         return _read_group(group, dequantize)
@@ -116,6 +145,11 @@ def _read_group(group: zarr.Group, dequantize: bool) -> TileData:
 
 def read_tile_header(source: Path | bytes) -> dict[str, Any]:
     """The tile's attributes only (reads the root metadata member, no array data)."""
+    with _corrupt_is_input_error(source):
+        return _read_header(source)
+
+
+def _read_header(source: Path | bytes) -> dict[str, Any]:
     if isinstance(source, bytes | bytearray):
         zf = zipfile.ZipFile(io.BytesIO(source))
     else:
