@@ -7,6 +7,7 @@ file and row; per-frame absences (no GPS, no odometry) are allowed and recorded 
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 from dataclasses import dataclass
@@ -68,7 +69,9 @@ def read_camera(path: Path) -> Intrinsics:
     if not path.is_file():
         raise InputError(f"{path}: camera file not found")
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(path.read_bytes())
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not UTF-8 JSON") from None
     except json.JSONDecodeError as exc:
         raise InputError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
     if not isinstance(data, dict):
@@ -133,8 +136,12 @@ def read_ground_truth(path: str | Path) -> list[GroundTruthPose]:
 def _read_csv(path: Path, required: tuple[str, ...]) -> list[tuple[int, dict[str, str]]]:
     if not path.is_file():
         raise InputError(f"{path}: file not found")
-    with open(path, newline="") as fh:
-        reader = csv.DictReader(fh)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: not UTF-8 text (bad byte at offset {exc.start})") from None
+    reader = csv.DictReader(io.StringIO(text, newline=""))
+    try:
         header = [h.strip() for h in (reader.fieldnames or [])]
         missing = [c for c in required if c not in header]
         if missing:
@@ -145,6 +152,8 @@ def _read_csv(path: Path, required: tuple[str, ...]) -> list[tuple[int, dict[str
             if None in row or any(row.get(c) is None for c in required):
                 raise InputError(f"{path} row {i}: wrong number of cells")
             rows.append((i, row))
+    except csv.Error as exc:
+        raise InputError(f"{path}: not a CSV file ({exc})") from None
     seen: set[str] = set()
     for i, row in rows:
         key = row["frame"].strip()
