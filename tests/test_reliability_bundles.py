@@ -1,0 +1,208 @@
+"""Device-side readers under attack: bad bundles are refused before anything is written, and fuzzed bundle,
+tile and sequence inputs only ever raise InputError (never another exception, never a hang)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import zipfile
+from contextlib import contextmanager
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from test_bundle import TIDS, make_tile, publish, rezip
+
+from catalog.bundle import write_bundle
+from catalog.folder import Catalog
+from catalog.signing import generate_keypair
+from spotter.errors import InputError
+from spotter.localize.sequence import read_sequence
+from spotter.localize.tilestore import TileStore
+from spotter.tiles.bundle import BundleSource
+from spotter.tiles.store import read_tile, read_tile_header, write_tile
+
+FUZZ = settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+CAMERA = {"width": 64, "height": 36, "fx": 32.0, "fy": 32.0, "cx": 32.0, "cy": 18.0}
+
+
+@contextmanager
+def no_hang(seconds: int = 20):
+    """Fail (instead of hanging the suite) if the block runs longer than `seconds`."""
+
+    def expire(*_):
+        raise TimeoutError(f"reader ran longer than {seconds} s")
+
+    old = signal.signal(signal.SIGALRM, expire)
+    signal.alarm(seconds)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> dict[str, Path]:
+    """A signed bundle of four tiles, its public key, and one tile file."""
+    root = tmp_path_factory.mktemp("bundles")
+    cat = Catalog.create(root / "cat")
+    np.savez(cat.codebooks_dir / "cbA.npz", centers=np.eye(4, dtype=np.float32))
+    publish(cat, TIDS)
+    generate_keypair(root / "k.pem", root / "k.pub")
+    write_bundle(cat, cat.records(), root / "b.bundle", sign_key=root / "k.pem")
+    write_tile(make_tile(TIDS[0]), root / "one.zarr.zip")
+    return {"root": root, "bundle": root / "b.bundle", "pub": root / "k.pub", "tile": root / "one.zarr.zip"}
+
+
+def _sequence(folder: Path) -> Path:
+    (folder / "frames").mkdir(parents=True)
+    (folder / "camera.json").write_text(json.dumps(CAMERA))
+    cv2.imwrite(str(folder / "frames" / "0.png"), np.zeros((36, 64, 3), np.uint8))
+    (folder / "frames.csv").write_text("frame,t,image\n0,0.0,frames/0.png\n")
+    return folder
+
+
+def _files(root: Path) -> list[Path]:
+    return sorted(p for p in root.rglob("*"))
+
+
+@pytest.mark.parametrize(
+    ("name", "tamper", "message"),
+    [
+        ("traversal", lambda b, d: rezip(b, d, add={"../../evil.txt": b"x"}), "unsafe member path '../../evil.txt'"),
+        ("absolute", lambda b, d: rezip(b, d, add={"/etc/evil": b"x"}), "unsafe member path '/etc/evil'"),
+        ("truncated", lambda b, d: d.write_bytes(b.read_bytes()[:-200]) and d, "truncated"),
+        (
+            "checksum",
+            lambda b, d: rezip(b, d, replace={f"tiles/{TIDS[2]}.zarr.zip": b"PK\x05\x06" + b"\x00" * 18}),
+            f"checksum mismatch for tiles/{TIDS[2]}.zarr.zip",
+        ),
+    ],
+)
+def test_tampered_bundle_is_refused_by_localize_before_anything_is_written(world, tmp_path, run_cli, name, tamper,
+                                                                           message):  # fmt: skip
+    bad = tmp_path / f"{name}.bundle"
+    tamper(world["bundle"], bad)
+    seq = _sequence(tmp_path / "seq")
+    before = _files(tmp_path)
+    res = run_cli("localize", "--db", bad, "--sequence", seq, "--mode", "free", "--out", tmp_path / "out" / "t.csv")
+    assert res.code == 2 and res.err.count("\n") == 1 and message in res.err, res.err
+    assert _files(tmp_path) == before  # no trajectory, no folder, nothing extracted beside the bundle
+    assert not (tmp_path.parent / "evil.txt").exists() and not Path("/etc/evil").exists()
+
+
+def test_refused_bundle_never_reaches_the_tile_store(world, tmp_path, monkeypatch):
+    """Verification runs in BundleSource's constructor: a tile with a bad checksum is never read_tile'd."""
+    loads = []
+    monkeypatch.setattr("spotter.tiles.store.read_tile", lambda *a, **k: loads.append(a) or None)
+    member = f"tiles/{TIDS[1]}.zarr.zip"
+    with zipfile.ZipFile(world["bundle"]) as zf:
+        data = bytearray(zf.read(member))
+    data[100] ^= 0x01
+    bad = rezip(world["bundle"], tmp_path / "bit.bundle", replace={member: bytes(data)})
+    with pytest.raises(InputError, match=f"bit.bundle: checksum mismatch for {member}"):
+        TileStore(BundleSource(bad, public_key=world["pub"], require_signature=True))
+    assert loads == []
+
+
+def test_unsigned_and_rolled_back_bundles_are_refused_when_signing_is_required(world, tmp_path):
+    with zipfile.ZipFile(world["bundle"]) as zin, zipfile.ZipFile(tmp_path / "u.bundle", "w") as zout:
+        for n in zin.namelist():
+            if n != "manifest.sig":
+                zout.writestr(n, zin.read(n))
+    with pytest.raises(InputError, match=r"u.bundle: not signed \(no manifest.sig\)"):
+        BundleSource(tmp_path / "u.bundle", public_key=world["pub"], require_signature=True)
+    with pytest.raises(InputError, match=r"version 1 is older than the installed 5 \(rollback refused\)"):
+        BundleSource(world["bundle"], public_key=world["pub"], require_signature=True, min_bundle_version=5)
+
+
+@FUZZ
+@given(st.data())
+def test_fuzzed_signed_bundle_never_verifies_with_changed_bytes(world, data):
+    """With signing required, any byte change is refused (or changes nothing that is read) — never a crash."""
+    raw = bytearray(world["bundle"].read_bytes())
+    pos = data.draw(st.integers(0, len(raw) - 1))
+    raw[pos] = (raw[pos] + data.draw(st.integers(1, 255))) % 256
+    fuzzed = world["root"] / "fz.bundle"
+    fuzzed.write_bytes(bytes(raw))
+    with no_hang():
+        try:
+            src = BundleSource(fuzzed, public_key=world["pub"], require_signature=True)
+        except InputError:
+            return
+        for tid in src.tile_ids():  # a change outside every member (zip padding, timestamps) is harmless
+            assert src.read_tile(tid).tile_id == tid
+        src.close()
+
+
+@FUZZ
+@given(st.data())
+def test_fuzzed_tile_bytes_only_raise_input_error(world, data):
+    raw = bytearray(world["tile"].read_bytes())
+    for _ in range(data.draw(st.integers(1, 6))):
+        pos = data.draw(st.integers(0, len(raw) - 1))
+        raw[pos] = data.draw(st.integers(0, 255))
+    if data.draw(st.booleans()):
+        raw = raw[: data.draw(st.integers(0, len(raw)))]
+    with no_hang():
+        for reader in (read_tile, read_tile_header):
+            try:
+                reader(bytes(raw))
+            except InputError:
+                pass
+
+
+@FUZZ
+@given(data=st.data())
+def test_fuzzed_tile_file_only_raises_input_error(world, data, tmp_path):
+    raw = bytearray(world["tile"].read_bytes())
+    pos = data.draw(st.integers(0, len(raw) - 1))
+    raw[pos] = data.draw(st.integers(0, 255))
+    path = tmp_path / "fz.zarr.zip"
+    path.write_bytes(bytes(raw[: data.draw(st.integers(0, len(raw)))]))
+    with no_hang():
+        try:
+            read_tile(path)
+        except InputError:
+            pass
+
+
+CSV_CELLS = st.one_of(
+    st.sampled_from(["0", "1", "0.2", "-1", "nan", "inf", "", "frames/0.png", "../x.png", "1e400", "41.4", "x"]),
+    st.text(max_size=8),
+)
+
+
+@FUZZ
+@given(
+    header=st.lists(
+        st.sampled_from(["frame", "t", "image", "gps_lat", "gps_lon", "gps_sigma", "odo_dx", "odo_dy", "zz"]),
+        max_size=9,
+    ),
+    rows=st.lists(st.lists(CSV_CELLS, max_size=9), max_size=5),
+    junk=st.binary(max_size=40),
+    camera=st.one_of(
+        st.just(json.dumps(CAMERA)),
+        st.dictionaries(
+            st.sampled_from(list(CAMERA)), st.one_of(st.integers(-5, 99), st.floats(), st.text(max_size=3))
+        ).map(json.dumps),
+        st.text(max_size=20),
+    ),
+)
+def test_fuzzed_sequence_only_raises_input_error(tmp_path_factory, header, rows, junk, camera):
+    folder = tmp_path_factory.mktemp("seq")
+    (folder / "frames").mkdir()
+    cv2.imwrite(str(folder / "frames" / "0.png"), np.zeros((36, 64, 3), np.uint8))
+    (folder / "camera.json").write_text(camera)
+    text = ",".join(header) + "\n" + "\n".join(",".join(r) for r in rows) + "\n"
+    (folder / "frames.csv").write_bytes(text.encode("utf-8", "surrogatepass") + junk)
+    with no_hang():
+        try:
+            seq = read_sequence(folder)
+        except InputError:
+            return
+    assert seq.frames and all(b.t > a.t for a, b in zip(seq.frames, seq.frames[1:], strict=False))
