@@ -32,7 +32,7 @@ def spotter(*args: str) -> None:
 
 
 def prepare(work: Path, layout: str, seconds: float, gps_sigma: float, seed: int) -> tuple[Path, Path, Path]:
-    """City, one sequence and the database covering it (bbox = the walk plus 150 m)."""
+    """City, one sequence and the database of the whole (small) simulated city."""
     city, seqs, catalog = work / "city", work / f"seq_sigma{gps_sigma:g}", work / "catalog"
     if not (city / "map.json").is_file():
         spotter("sim", "city", "--layout", layout, "--seed", "0", "--out", str(city))
@@ -42,12 +42,7 @@ def prepare(work: Path, layout: str, seconds: float, gps_sigma: float, seed: int
     seq = sorted(seqs.glob("*/frames.csv"))[0].parent
     gt = next(p for p in (seq / "gt.csv", seqs / "gt.csv", seq.parent / f"{seq.name}_gt.csv") if p.is_file())
     if not (catalog / "catalog.parquet").is_file():
-        truth = read_ground_truth(gt)
-        lat = np.array([g.lat for g in truth])
-        lon = np.array([g.lon for g in truth])
-        dlat, dlon = 150 / 111_320, 150 / (111_320 * np.cos(np.radians(lat.mean())))
-        bbox = f"{lon.min() - dlon},{lat.min() - dlat},{lon.max() + dlon},{lat.max() + dlat}"
-        spotter("build", "--region", str(city), "--bbox", bbox, "--imagery", "sim", "--catalog", str(catalog))
+        spotter("build", "--region", str(city), "--imagery", "sim", "--catalog", str(catalog))
     return catalog, seq, gt
 
 

@@ -6,11 +6,15 @@ known start reaches R@10 m >= 80 %. Everything runs through the CLI as a user wo
 
 from __future__ import annotations
 
+import csv
 import json
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from spotter.geo import Projector, utm_epsg_for
 from spotter.localize.sequence import read_ground_truth
 
 pytestmark = pytest.mark.slow
@@ -29,6 +33,28 @@ def _one_sequence(root):
     return found[0]
 
 
+def with_gps_noise(src: Path, dst: Path, sigma: float, seed: int) -> Path:
+    """The paper's GPS-noise ablation: the same frames, zero-mean Gaussian noise of σ per axis added to each fix."""
+    dst.mkdir(parents=True)
+    (dst / "frames").symlink_to((src / "frames").resolve())
+    for name in ("camera.json", "gt.csv", "gt.json"):
+        shutil.copy(src / name, dst / name)
+    rng = np.random.default_rng(seed)
+    with open(src / "frames.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    proj = Projector(utm_epsg_for(float(rows[0]["gps_lat"]), float(rows[0]["gps_lon"])))
+    for row in rows:
+        if row["gps_lat"]:
+            e, n = proj.to_utm(float(row["gps_lat"]), float(row["gps_lon"]))
+            lat, lon = proj.to_latlon(e + rng.normal(0, sigma), n + rng.normal(0, sigma))
+            row.update(gps_lat=f"{float(lat):.8f}", gps_lon=f"{float(lon):.8f}", gps_sigma=f"{sigma:g}")
+    with open(dst / "frames.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    return dst
+
+
 @pytest.fixture(scope="module")
 def chain(tmp_path_factory):
     from spotter.cli import main
@@ -42,20 +68,15 @@ def chain(tmp_path_factory):
     root = tmp_path_factory.mktemp("e2e")
     city = root / "city"
     run("sim", "city", "--layout", "eixample", "--seed", 0, "--out", city)
-    seqs = {}
-    for sigma in (0, 30):
-        out = root / f"seq{sigma}"
-        run("sim", "sequences", "--city", city, "--count", 1, "--seconds", SECONDS, "--gps-sigma", sigma,
-            "--seed", SEED, "--out", out)  # fmt: skip
-        seqs[sigma] = _one_sequence(out)
+    out = root / "seq0"
+    run("sim", "sequences", "--city", city, "--count", 1, "--seconds", SECONDS, "--gps-sigma", 0, "--gps-bias", 0,
+        "--no-multipath", "--seed", SEED, "--out", out)  # fmt: skip
+    seqs = {0: _one_sequence(out)}
+    seqs[30] = with_gps_noise(seqs[0], root / "seq30", 30.0, seed=SEED)
     truth = read_ground_truth(_gt(seqs[0]))
-    lat, lon = np.array([g.lat for g in truth]), np.array([g.lon for g in truth])
-    m = 90.0
-    dlat, dlon = m / 111_320, m / (111_320 * np.cos(np.radians(lat.mean())))
-    bbox = f"{lon.min() - dlon},{lat.min() - dlat},{lon.max() + dlon},{lat.max() + dlat}"
     catalog = root / "catalog"
-    run("build", "--region", city, "--bbox", bbox, "--imagery", "sim", "--catalog", catalog, "--workers", 1)
-    return {"root": root, "catalog": catalog, "seqs": seqs, "start": f"{lat[0]},{lon[0]}"}
+    run("build", "--region", city, "--imagery", "sim", "--catalog", catalog, "--workers", 1)
+    return {"root": root, "catalog": catalog, "seqs": seqs, "start": f"{truth[0].lat},{truth[0].lon}"}
 
 
 def _localize_and_score(run_cli, chain, name, seq, *extra):

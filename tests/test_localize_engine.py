@@ -300,6 +300,7 @@ def test_tile_store_lazy_lru_and_index(tile):
     assert src.reads == 0  # nothing loaded until asked
     idx = store.index_around(E0, N0, 50.0)
     assert len(idx) == tile.n_viewpoints and src.reads == 1
+    assert idx.n_keypoints.sum() == len(tile.kp_xy) and idx.n_keypoints[5] == tile.kp_offsets[6] - tile.kp_offsets[5]
     store.index_around(E0 + 10, N0, 50.0)
     assert src.reads == 1  # cached
     f = store.features(tile, 3)

@@ -228,7 +228,8 @@ class Localizer:
             centre, sigma = prior
             r = self.radius.radius(sigma)
             index = self.store.index_around(centre[0], centre[1], r)
-            mask = retrieval.spatial_mask(index, centre, r)
+            # a viewpoint with fewer landmarks than a verification needs cannot be the answer
+            mask = retrieval.spatial_mask(index, centre, r) & (index.n_keypoints >= self.cfg.min_homography_inliers)
             if self.mode == "free":
                 mask &= self._street_mask(index, centre, r)
             else:

@@ -46,6 +46,7 @@ class ViewIndex:
     northing: np.ndarray  # [V] float64
     heading: np.ndarray  # [V] float32 degrees
     global_desc: np.ndarray  # [V,D] float32
+    n_keypoints: np.ndarray  # [V] int, 3D landmarks per viewpoint
 
     def __len__(self) -> int:
         return len(self.tile)
@@ -58,7 +59,8 @@ class ViewIndex:
     def stack(cls, tiles: list[TileData]) -> ViewIndex:
         if not tiles:
             e = np.zeros(0)
-            return cls([], np.zeros(0, int), np.zeros(0, int), e, e.copy(), np.zeros(0, np.float32), np.zeros((0, 0)))
+            z = np.zeros(0, int)
+            return cls([], z, z.copy(), e, e.copy(), np.zeros(0, np.float32), np.zeros((0, 0)), z.copy())
         vp = [t.viewpoints for t in tiles]
         n = [t.n_viewpoints for t in tiles]
         return cls(
@@ -69,6 +71,7 @@ class ViewIndex:
             np.concatenate([v["northing"] for v in vp]).astype(np.float64),
             np.concatenate([v["heading"] for v in vp]).astype(np.float32),
             np.concatenate([t.global_desc for t in tiles]).astype(np.float32),
+            np.concatenate([np.diff(t.kp_offsets) for t in tiles]).astype(np.int64),
         )
 
 
