@@ -18,6 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import shapely
+from scipy.ndimage import minimum_filter1d, uniform_filter1d
 from shapely.geometry import LineString
 
 from spotter.camera import Camera, Intrinsics, Pose
@@ -108,25 +109,9 @@ def sidewalk_walk(
     s = np.r_[0.0, np.cumsum(speed[1:] / cam.fps)]
     centre = street_route(mapdata, s[-1] + 60.0, rng)
     side = 1.0 if rng.random() < 0.5 else -1.0  # +1: left of the direction of travel
-    walk_line = centre.offset_curve(side * offset_m, join_style="round")
-    parts = sorted(shapely.get_parts(walk_line), key=lambda p: -p.length)
-    if not parts or parts[0].length < s[-1] + 20.0:  # the offset broke up (a U-turn): offset point by point
-        walk_line = _offset_pointwise(centre, side * offset_m)
-    else:
-        walk_line = parts[0]
+    walk_line = _sidewalk_line(centre, grid, side, offset_m)
     s0 = 10.0
-    pts = np.array([walk_line.interpolate(s0 + si).coords[0] for si in s])
-    centre_pts = np.array([centre.interpolate(centre.project(shapely.Point(p))).coords[0] for p in pts])
-    alpha = np.ones(n)
-    for k in range(n):  # pull back towards the kerb wherever the sidewalk would enter a building
-        while alpha[k] > 0 and grid.height_at(centre_pts[k] + alpha[k] * (pts[k] - centre_pts[k]))[0] > 0:
-            alpha[k] -= 0.1
-        probe = centre_pts[k] + (alpha[k] + 0.25) * (pts[k] - centre_pts[k])
-        if alpha[k] > 0.3 and grid.height_at(probe)[0] > 0:
-            alpha[k] -= 0.2
-    smooth = np.convolve(np.pad(alpha, 5, mode="edge"), np.ones(11) / 11, mode="valid")
-    alpha = np.minimum(alpha, smooth)  # smooth the swerves but never back into a wall
-    xy = centre_pts + np.clip(alpha, 0, 1)[:, None] * (pts - centre_pts)
+    xy = np.array([walk_line.interpolate(s0 + si).coords[0] for si in s])
     ahead = np.array([walk_line.interpolate(s0 + si + 2.0).coords[0] for si in s]) - np.array(
         [walk_line.interpolate(max(0.0, s0 + si - 2.0)).coords[0] for si in s]
     )
@@ -149,15 +134,27 @@ def sidewalk_walk(
     return Walk(t, xy, heading, pitch, roll, z, centre, side)
 
 
-def _offset_pointwise(line: LineString, dist: float) -> LineString:
-    """A parallel line built point by point (metre steps) along the local left normal; `dist` < 0 goes right."""
-    out = []
-    for si in np.arange(0.0, line.length, 1.0):
-        a = np.asarray(line.interpolate(max(0.0, si - 1.0)).coords[0])
-        b = np.asarray(line.interpolate(min(line.length, si + 1.0)).coords[0])
-        tan = (b - a) / max(np.linalg.norm(b - a), 1e-9)
-        out.append(np.asarray(line.interpolate(si).coords[0]) + dist * np.array([-tan[1], tan[0]]))
-    return LineString(out)
+def _sidewalk_line(centre: LineString, grid: HeightGrid, side: float, offset_m: float) -> LineString:
+    """The walker's line: `offset_m` beside the centreline, closer in where the street is narrower.
+
+    Normals come from a tangent over +-6 m (wider than the offset), so corners turn in a smooth arc without
+    loops. The offset keeps 1 m from the facades; a 30 m minimum filter then a 20 m box filter ease in and
+    out of narrow stretches while every point stays at or below its own clearance.
+    """
+    ss = np.arange(0.0, centre.length, 0.5)
+    pts = np.array([centre.interpolate(v).coords[0] for v in ss])
+    ahead = np.array([centre.interpolate(min(centre.length, v + 6.0)).coords[0] for v in ss])
+    behind = np.array([centre.interpolate(max(0.0, v - 6.0)).coords[0] for v in ss])
+    tan = ahead - behind
+    tan /= np.maximum(np.linalg.norm(tan, axis=1), 1e-9)[:, None]
+    normal = side * np.stack([-tan[:, 1], tan[:, 0]], 1)
+    radii = np.arange(0.25, offset_m + 1.5, 0.25)
+    probes = pts[:, None, :] + normal[:, None, :] * radii[None, :, None]
+    blocked = grid.height_at(probes.reshape(-1, 2)).reshape(len(ss), len(radii)) > 0
+    clearance = np.where(blocked.any(1), radii[np.argmax(blocked, axis=1)], np.inf)
+    offset = np.clip(np.minimum(offset_m, clearance - 1.0), 0.0, offset_m)
+    offset = uniform_filter1d(minimum_filter1d(offset, 61, mode="nearest"), 41, mode="nearest")
+    return LineString(pts + normal * offset[:, None])
 
 
 def street_occluders(mapdata: MapData, walk: Walk, rng: np.random.Generator) -> tuple[list[Occluder], list]:
