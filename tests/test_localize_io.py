@@ -132,3 +132,21 @@ def test_device_runtime_imports_without_orchestration():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_localize_cli_rejects_bad_input_in_one_line(tmp_path, run_cli):
+    seq = make_sequence(tmp_path / "seq", GOOD)
+    out = tmp_path / "t.csv"
+    r = run_cli("localize", "--db", tmp_path / "nodb", "--sequence", seq, "--out", out)
+    assert r.code == 2 and r.err.strip() == (
+        f"spotter: error: database not found: {tmp_path / 'nodb'} (expected a catalog folder or a bundle file)"
+    )
+    r = run_cli("localize", "--db", tmp_path, "--sequence", seq, "--out", out, "--mode", "fly")
+    assert r.code == 2 and "--mode must be one of gps, free, got 'fly'" in r.err
+    r = run_cli("localize", "--db", tmp_path, "--sequence", seq, "--out", tmp_path / "t.txt")
+    assert r.code == 2 and "--out must be a .csv file" in r.err
+    r = run_cli("localize", "--db", tmp_path, "--sequence", seq, "--out", out, "--start", "north")
+    assert r.code == 2 and "expected LAT,LON in degrees, got 'north'" in r.err
+    r = run_cli("localize", "--db", tmp_path, "--sequence", tmp_path / "noseq", "--out", out)
+    assert r.code == 2 and "sequence folder not found" in r.err
+    assert not out.exists()
