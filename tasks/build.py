@@ -20,6 +20,7 @@ from prefect.tasks import exponential_backoff
 from catalog.folder import Catalog
 from catalog.records import record_for_tile
 from spotter.config import SpotterConfig
+from spotter.errors import InputError
 from spotter.geo import TileKey
 from spotter.imagery.base import Viewpoint
 from tasks.region import RegionSpec, load_map, make_region_provider
@@ -78,6 +79,17 @@ def build_one_tile(
     }
 
 
+# Errors that a retry cannot fix: bad input and deterministic data/programming errors. Everything else
+# (network, disk, a dying worker's OSError, timeouts) is retried with backoff.
+PERMANENT_ERRORS = (InputError, ValueError, TypeError, KeyError)
+
+
+def retry_transient(task_obj: Any, task_run: Any, state: Any) -> bool:
+    """Prefect retry condition: retry a failed tile unless its exception is a permanent error."""
+    exc = state.data if isinstance(state.data, BaseException) else state.result(raise_on_failure=False)
+    return not isinstance(exc, PERMANENT_ERRORS)
+
+
 build_tile_task = task(
     build_one_tile,
     name="build-tile",
@@ -85,6 +97,7 @@ build_tile_task = task(
     retries=2,
     retry_delay_seconds=exponential_backoff(backoff_factor=5),
     retry_jitter_factor=0.5,
+    retry_condition_fn=retry_transient,
     persist_result=False,
     cache_policy=NO_CACHE,
 )

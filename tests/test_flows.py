@@ -293,3 +293,15 @@ def test_empty_region_fails_before_any_server_starts(tmp_path, run_cli):
         and res.err.strip().splitlines()[-1] == "spotter: error: Helsinki.osm.pbf: no drive roads in the file"
     )
     assert "Prefect UI" not in res.err and not (tmp_path / "c").exists()
+
+
+def test_tile_retries_only_transient_errors():
+    from prefect.states import Failed
+
+    from tasks.build import build_tile_task, retry_transient
+
+    assert build_tile_task.retries == 2 and build_tile_task.retry_condition_fn is retry_transient
+    assert retry_transient(None, None, Failed(data=OSError("connection reset")))
+    assert retry_transient(None, None, Failed(data=TimeoutError()))
+    assert not retry_transient(None, None, Failed(data=InputError("bad region")))
+    assert not retry_transient(None, None, Failed(data=ValueError("broadcast")))
