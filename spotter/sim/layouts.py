@@ -42,6 +42,7 @@ def to_mapdata(plan: LayoutPlan, name: str, seed: int) -> MapData:
     key_to_id: dict[tuple[int, int], str] = {}
 
     def node(x: float, y: float) -> str:
+        """The graph node at a (deduplicated, 10 cm) position, created on first use."""
         key = (round(x * 10), round(y * 10))
         if key not in key_to_id:
             key_to_id[key] = f"n{len(key_to_id)}"

@@ -234,6 +234,7 @@ class Renderer:
             right = along * (length * (c1 - c0) / tw)
 
             def texture(w=w, level=lv, c0=c0, c1=c1):
+                """The piece's texture columns, generated only if the piece turns out visible."""
                 return self.wall_texture(w, level)[:, c0:c1]
 
             self._draw_quad(tgt, top_left, right, np.array([0.0, 0.0, -height]), texture,

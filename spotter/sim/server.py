@@ -80,12 +80,15 @@ def _every(n: int, k: int) -> bool:
 
 def _make_handler(state: _State) -> type[BaseHTTPRequestHandler]:
     class Handler(BaseHTTPRequestHandler):
+        """Answers the two Static API paths from the simulator, applying the configured faults."""
+
         protocol_version = "HTTP/1.1"
 
         def log_message(self, format: str, *args) -> None:  # noqa: A002 - the base class's signature
             """Silence http.server's stderr log: requests carry API keys."""
 
         def do_GET(self) -> None:
+            """One GET: count it, apply faults, answer, log it without the key."""
             url = urlparse(self.path)
             params = {k: v[-1] for k, v in parse_qs(url.query).items()}
             key = params.pop("key", "")

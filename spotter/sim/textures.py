@@ -308,6 +308,7 @@ def ground_texture(
     w, h = int((x1 - x0) * ppm), int((y1 - y0) * ppm)
 
     def px(xy: np.ndarray) -> np.ndarray:
+        """World points [N,2] -> texture pixels (north up)."""
         xy = np.asarray(xy, float)
         return np.stack([(xy[:, 0] - origin[0] - x0) * ppm, (y1 - (xy[:, 1] - origin[1])) * ppm], 1)
 
