@@ -317,7 +317,7 @@ def write_sequences(
         )
         gt = {
             "note": "ground truth and generator settings; not an input of the localizer",
-            "city": {"layout": city.layout, "seed": city.seed, "epsg": city.map.epsg},
+            "city": {"layout": city.layout, "seed": city.seed, "epsg": city.map.epsg, "bbox": city.bbox},
             "seed": seed,
             "index": i,
             "camera": dataclasses.asdict(cam),
