@@ -16,7 +16,7 @@ from flows.progress import BuildProgress, progress_listener
 from flows.refresh import refresh_stale
 from flows.runtime import dask_cluster, prefect_api
 from spotter.config import SpotterConfig
-from tasks.region import RegionSpec, load_map
+from tasks.region import RegionSpec, load_map, make_region_provider
 
 
 def run_build(
@@ -29,8 +29,11 @@ def run_build(
     on_progress: Callable[[BuildProgress], None] | None = None,
 ) -> dict[str, Any]:
     """Build a region into `catalog_dir`; `on_start(prefect_ui, dask_dashboard)` is told the addresses."""
-    load_map(spec, cfg)  # bad or empty regions fail here, before a server or cluster starts (cached for the flow)
+    # Bad or empty regions and unusable imagery (no key, sim without a city) fail here, before a server or
+    # cluster starts; the map is cached for the flow, which runs in this process.
+    load_map(spec, cfg)
     cat = Catalog.create(catalog_dir)
+    make_region_provider(spec, cfg, cat.root / "cache" / "imagery")
     with prefect_api() as api, dask_cluster(workers, dask_address, _scratch(cat.root)) as cluster:
         if on_start:
             on_start(api.ui_url, cluster.dashboard)

@@ -305,3 +305,14 @@ def test_tile_retries_only_transient_errors():
     assert retry_transient(None, None, Failed(data=TimeoutError()))
     assert not retry_transient(None, None, Failed(data=InputError("bad region")))
     assert not retry_transient(None, None, Failed(data=ValueError("broadcast")))
+
+
+@pytest.mark.slow
+def test_osm_region_with_sim_imagery_fails_before_any_server_starts(tmp_path, run_cli):
+    osm = Path(__file__).parent / "data" / "small_city.osm"
+    res = run_cli("build", "--osm", osm, "--imagery", "sim", "--catalog", tmp_path / "c")
+    assert res.code == 2 and "Prefect UI" not in res.err
+    assert (
+        res.err.strip().splitlines()[-1]
+        == "spotter: error: imagery 'sim' needs a simulated city (use --region, not --osm)"
+    )
