@@ -34,14 +34,14 @@ def _material(fac: FacadeParams, rng: np.random.Generator, h: int, w: int, ppm: 
         rows, cols = int(h / bh) + 2, int(w / bw) + 3
         tone = rng.standard_normal((rows, cols), dtype=np.float32) * 14.0
         yy = (np.arange(h) / bh).astype(int)
-        xx = np.arange(w)[None, :] / bw + 0.5 * (yy[:, None] % 2)
+        xx = np.arange(w, dtype=np.float32)[None, :] / np.float32(bw) + np.float32(0.5) * (yy[:, None] % 2)
         shade = shade + tone[yy[:, None], xx.astype(int)]
         mortar = ((np.arange(h) % bh) < 1.0)[:, None] | ((xx % 1.0) * bw < 1.0)
         shade = np.where(mortar, shade + 40.0, shade)
     elif material == "stone":
         bh, bw = 0.45 * ppm, 0.9 * ppm
         yy = (np.arange(h) / bh).astype(int)
-        xx = np.arange(w)[None, :] / bw + 0.37 * (yy[:, None] % 3)
+        xx = np.arange(w, dtype=np.float32)[None, :] / np.float32(bw) + np.float32(0.37) * (yy[:, None] % 3)
         tone = rng.standard_normal((int(h / bh) + 2, int(w / bw) + 4), dtype=np.float32) * 6.0
         shade = shade + tone[yy[:, None], xx.astype(int)]
         groove = ((np.arange(h) % bh) < 1.2)[:, None] | ((xx % 1.0) * bw < 1.2)
@@ -266,10 +266,8 @@ def facade_texture(
                 _balcony(img, 0, w, y_floor, fac, ppm)
         _ground_floor(img, rng, fac, ppm, width_m, wall_key)
     img += streams[3].standard_normal((h, w, 1), dtype=np.float32) * np.float32(2.5)
-    rgba = np.empty((h, w, 4), np.uint8)
-    rgba[:, :, :3] = np.clip(img, 0, 255)
-    rgba[:, :, 3] = 255
-    return rgba
+    np.clip(img, 0, 255, out=img)
+    return cv2.cvtColor(img.astype(np.uint8), cv2.COLOR_RGB2RGBA)  # opaque alpha
 
 
 # Carriageway half-widths in metres by OSM highway class (the rest of the street is sidewalk).
