@@ -7,6 +7,7 @@ Every write happens under an fcntl lock, re-reads the current state first, and l
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -190,7 +191,9 @@ class Catalog:
         """Move staged tiles into tiles/ and their records into the catalog as one new version.
 
         Under the lock: re-read the records, check each staged file against its record's sha256, bump the
-        version, os.replace the files, then replace catalog.parquet and catalog.json. Returns the new version.
+        version, write the new catalog.parquet to a temp file, and only then os.replace the files, the parquet
+        and catalog.json. A write error (disk full) therefore happens before any published file changes.
+        Returns the new version.
         """
         if not staged:
             return self.version
@@ -202,13 +205,17 @@ class Catalog:
                 size = item.path.stat().st_size
                 if size != item.record.bytes or sha256_file(item.path) != item.record.sha256:
                     raise InputError(f"staged tile {item.record.tile_id} does not match its checksum")
-            for item in staged:
-                os.replace(item.path, self.tile_path(item.record.tile_id))
-                item.record.version = version
-                item.record.status = STATUS_PUBLISHED
-                by_id[item.record.tile_id] = item.record
+            new = [dataclasses.replace(s.record, version=version, status=STATUS_PUBLISHED) for s in staged]
+            by_id.update({r.tile_id: r for r in new})
             tmp = self.parquet_path.with_name(f".catalog.parquet.{os.getpid()}.tmp")
-            write_records(list(by_id.values()), tmp)
+            try:
+                write_records(list(by_id.values()), tmp)
+            except BaseException:
+                tmp.unlink(missing_ok=True)
+                raise
+            for item, rec in zip(staged, new, strict=True):
+                os.replace(item.path, self.tile_path(rec.tile_id))
+                item.record.version, item.record.status = version, STATUS_PUBLISHED
             os.replace(tmp, self.parquet_path)
             info["version"] = version
             info["history"].append(
