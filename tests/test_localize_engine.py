@@ -305,3 +305,21 @@ def test_tile_store_lazy_lru_and_index(tile):
     assert src.reads == 1  # cached
     f = store.features(tile, 3)
     assert f.descriptors.dtype == np.float32 and len(f) == tile.kp_offsets[4] - tile.kp_offsets[3]
+
+
+def test_street_graph_merges_tile_graphs_and_drops_halo_duplicates(tile):
+    import dataclasses
+
+    # a neighbour tile whose halo repeats node "c" and edge b-c, and adds c-d
+    halo = TileGraph(
+        np.array(["b", "c", "d"]),
+        np.array([[E0 + 100, N0], [E0 + 320, N0], [E0 + 420, N0]]),
+        np.array([[0, 1], [1, 2]], np.int32),
+        np.array([220.0, 100.0]),
+    )
+    other = dataclasses.replace(tile, tile_id="other", graph=halo)
+    sg = StreetGraph.from_tiles([tile, other])
+    assert sg.graph.number_of_nodes() == 4 and len(sg) == 3
+    assert sg.graph.edges["c", "d"]["length"] == 100.0
+    near = sg.nearest_edges(np.array([[E0 + 400, N0 + 5], [E0, N0 - 3]]))
+    assert [set(sg.edges[k]) for k in near] == [{"c", "d"}, {"a", "b"}]
