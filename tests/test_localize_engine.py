@@ -323,3 +323,17 @@ def test_street_graph_merges_tile_graphs_and_drops_halo_duplicates(tile):
     assert sg.graph.edges["c", "d"]["length"] == 100.0
     near = sg.nearest_edges(np.array([[E0 + 400, N0 + 5], [E0, N0 - 3]]))
     assert [set(sg.edges[k]) for k in near] == [{"c", "d"}, {"a", "b"}]
+
+
+def test_gps_mode_between_fixes_uses_the_latest_fix_until_the_filter_exists(world, tile):
+    replay = Replay()
+    frames, truth = walk(world, replay, 3)
+    loc = make_localizer(tile, replay, "gps")
+    black = np.zeros((360, 640, 3), np.uint8)
+    first = loc.process(FrameInput("0", 0.0, black, (truth[0][0], truth[0][1], 3.0)))
+    assert first.status == "predicted_only"
+    # 1 Hz GPS: frame 1 has no fix; the fix of frame 0 (sigma 3 + 2.5·0.2 m) centres the search
+    assert loc._aged_fix(0.2) == pytest.approx((truth[0][0], truth[0][1], 3.5))
+    res = loc.process(FrameInput("1", 0.2, frames[1][2], None))
+    assert res.status == "localized" and res.gps_easting is None
+    assert math.hypot(res.easting - truth[1][0], res.northing - truth[1][1]) < 0.5

@@ -105,6 +105,7 @@ class Localizer:
         self.t_prev: float | None = None
         self.t_success: float | None = None
         self.heading: float | None = None
+        self.last_fix: tuple[float, float, float, float] | None = None  # t, easting, northing, sigma
         self._graph: tuple[tuple[str, ...], StreetGraph, np.ndarray] | None = None
         if start is not None:
             self.kf = KalmanFilter2D(np.asarray(start, float), cfg.sigma_p0_m)
@@ -112,9 +113,13 @@ class Localizer:
     # ---- per frame -------------------------------------------------------------------------------------
     def process(self, fin: FrameInput) -> FrameResult:
         ms = {s: 0.0 for s in STAGES}
-        gps = fin.gps
         if self.t_prev is not None and fin.t < self.t_prev:
             return self._record(fin, "time_backwards", None, 0, None, ms)
+        if fin.gps is not None:
+            self.last_fix = (fin.t, *fin.gps)
+        gps = fin.gps if self.mode == "gps" else None
+        if gps is None and self.mode == "gps" and self.kf is None:
+            gps = self._aged_fix(fin.t)
         dt = 0.0 if self.t_prev is None else fin.t - self.t_prev
         if self.t_success is None:
             self.t_success = fin.t
@@ -122,8 +127,8 @@ class Localizer:
         self.t_prev = fin.t
 
         tic = time.perf_counter()
-        if gps is not None:
-            self.motion_est.add(fin.t, gps[0], gps[1], gps[2])
+        if fin.gps is not None:
+            self.motion_est.add(fin.t, *fin.gps)
         motion = self.motion_est.estimate() if self.mode == "gps" else GpsMotion(None, None)
         if fin.odo is not None:
             self.aligner.step(*fin.odo)
@@ -193,6 +198,13 @@ class Localizer:
             self.kf.predict(cfg.sigma_q_odo_m, disp)
         else:
             self.kf.predict(fallback_process_sigma(cfg, dt_succ, dt))
+
+    def _aged_fix(self, t: float) -> tuple[float, float, float] | None:
+        """Before the filter exists, the latest GPS fix stands in for a missing one, its sigma grown by v_max·age."""
+        if self.last_fix is None:
+            return None
+        t_fix, e, n, sigma = self.last_fix
+        return e, n, sigma + self.cfg.v_max_mps * (t - t_fix)
 
     def _prior(self, gps: tuple[float, float, float] | None) -> tuple[np.ndarray, float | None] | None:
         """(centre, sigma for the radius) of this frame's search: the GPS fix, else the filter state."""
@@ -310,8 +322,8 @@ class Localizer:
     def _record(self, fin: FrameInput, status: str, pnp: PnpResult | None, tried: int, sigma_r, ms) -> FrameResult:
         if self.kf is not None:
             e, n = float(self.kf.x[0]), float(self.kf.x[1])
-        elif fin.gps is not None:
-            e, n = float(fin.gps[0]), float(fin.gps[1])
+        elif self.mode == "gps" and self.last_fix is not None:
+            e, n = float(self.last_fix[1]), float(self.last_fix[2])
         else:
             e = n = None
         return FrameResult(
