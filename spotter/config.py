@@ -75,7 +75,7 @@ class LiftConfig:
     tau_dist_m: float = 1.0
     max_depth_m: float = 80.0
     multiview_max_deviation_m: float = 1.0
-    multiview_min_support: int = 1  # neighbours that must confirm a point they can see (0: only drop contradictions)
+    multiview_min_support: int = 0  # neighbours that must confirm a point they see (0: drop only contradicted ones)
     max_reproj_px: float = 2.0
     min_parallax_deg: float = 1.0
     neighbour_radius_m: float = 40.0
