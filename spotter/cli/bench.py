@@ -1,17 +1,67 @@
-"""`spotter bench`: the paper's tables on the simulator."""
+"""`spotter bench`: the paper's tables on the simulator (builds through the Prefect flow; imports `flows` lazily)."""
 
 from __future__ import annotations
 
+import sys
+import time
 from pathlib import Path
+from typing import Any
 
 import typer
 
-from spotter.errors import NotBuiltError
+from spotter.config import SpotterConfig
+
+
+def _build_with_flow(city_dir: Path, catalog_dir: Path, cfg: SpotterConfig, workers: int) -> dict[str, Any]:
+    """`spotter build --region CITY --imagery sim`: the Prefect build flow on a local Dask cluster."""
+    from flows.run import run_build
+    from tasks.region import RegionSpec
+
+    spec = RegionSpec.make(str(city_dir), None, None, "sim")
+    return run_build(spec, catalog_dir, cfg, workers)
+
+
+def _catalog_stats(catalog_dir: Path) -> dict[str, int]:
+    from catalog.folder import Catalog
+
+    records = Catalog.open(catalog_dir).records()
+    return {
+        "tiles": len(records),
+        "viewpoints": sum(r.n_viewpoints for r in records),
+        "bytes": sum(r.bytes for r in records),
+    }
+
+
+def _catalog_ops():
+    from catalog.folder import Catalog
+    from spotter.bench.runner import CatalogOps
+
+    return CatalogOps(
+        build=_build_with_flow,
+        verify=lambda p: Catalog.open(p).verify(),
+        version=lambda p: Catalog.open(p).version,
+        stats=_catalog_stats,
+    )
 
 
 def bench(
-    suite: str = typer.Option("quick", help="quick | paper"),
+    suite: str = typer.Option("quick", help="quick | paper | smoke"),
     out: Path = typer.Option(..., help="Output folder for results.json, results.md and plots."),
 ) -> None:
     """Build databases, run every method on simulated sequences and write the paper's tables."""
-    raise NotBuiltError("spotter bench is not built yet")
+    from spotter.bench.plots import write_plots
+    from spotter.bench.report import write_report
+    from spotter.bench.runner import results, run_suite
+    from spotter.bench.suites import get_suite
+
+    definition = get_suite(suite)
+    t0 = time.perf_counter()
+
+    def log(msg: str) -> None:
+        print(f"[bench {time.perf_counter() - t0:6.0f} s] {msg}", file=sys.stderr, flush=True)
+
+    state = run_suite(suite, definition, out, _catalog_ops(), log)
+    data = results(state)
+    plots = write_plots(state, data)
+    js, md = write_report(state, data, plots)
+    print(f"suite '{suite}' done in {time.perf_counter() - t0:.0f} s: wrote {js}, {md} and {len(plots)} plots")

@@ -1,0 +1,103 @@
+"""The methods a suite compares, keyed by their table name: Spotter in both modes, the baselines, the backend ablation.
+
+Each method maps one sequence (and the database of its city built with the method's feature backend) to the
+localizer's per-frame records, so all of them are written and scored the same way.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+from spotter.bench import baselines
+from spotter.config import SpotterConfig
+from spotter.localize.engine import FrameResult
+from spotter.localize.run import localize_sequence
+from spotter.localize.sequence import GroundTruthPose, Sequence, read_ground_truth, read_sequence
+from spotter.localize.tilestore import TileStore, open_source
+
+
+@dataclass
+class RunInputs:
+    """What a method sees for one run: the sequence folder, its ground truth, the database and settings."""
+
+    seq_dir: Path
+    gt_csv: Path
+    db: Path
+    cfg: SpotterConfig
+    queries: Callable[[], baselines.QueryDescriptors]  # the sequence's query descriptors (computed once, cached)
+
+    @cached_property
+    def seq(self) -> Sequence:
+        return read_sequence(self.seq_dir)
+
+    @cached_property
+    def truth(self) -> list[GroundTruthPose]:
+        return read_ground_truth(self.gt_csv)
+
+    @cached_property
+    def whole_store(self) -> TileStore:
+        """The database with a cache large enough to hold every tile (retrieval over the whole database)."""
+        source = open_source(self.db)
+        return TileStore(source, max(len(source.tile_ids()), 1))
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """A method: its runner, the feature backend of the database it needs, and whether it depends on GPS."""
+
+    name: str
+    run: Callable[[RunInputs], list[FrameResult]]
+    backend: str
+    uses_gps: bool
+    note: str
+
+
+def _spotter_gps(inp: RunInputs) -> list[FrameResult]:
+    return localize_sequence(inp.db, inp.seq_dir, "gps", inp.cfg)[0]
+
+
+def _spotter_free(inp: RunInputs) -> list[FrameResult]:
+    first = inp.truth[0]
+    return localize_sequence(inp.db, inp.seq_dir, "free", inp.cfg, (first.lat, first.lon))[0]
+
+
+def _gps_only(inp: RunInputs) -> list[FrameResult]:
+    return baselines.gps_only(inp.seq, inp.whole_store.epsg)
+
+
+def _anyloc_gps(inp: RunInputs) -> list[FrameResult]:
+    return baselines.retrieval_track(inp.whole_store, inp.seq, inp.queries(), inp.cfg, use_gps=True)
+
+
+def _anyloc(inp: RunInputs) -> list[FrameResult]:
+    return baselines.retrieval_track(inp.whole_store, inp.seq, inp.queries(), inp.cfg, use_gps=False)
+
+
+def _odometry(inp: RunInputs) -> list[FrameResult]:
+    return baselines.odometry_only(inp.seq, inp.truth, inp.whole_store.epsg)
+
+
+_BASE: dict[str, tuple[Callable[[RunInputs], list[FrameResult]], bool, str]] = {
+    "SpotterGPS": (_spotter_gps, True, "`spotter localize --mode gps`"),
+    "Spotter": (_spotter_free, False, "`--mode free`, GPS-free, started from the first ground-truth position"),
+    "GPS only": (_gps_only, True, "raw GPS fixes, held between fixes"),
+    "AnyLocGPS": (_anyloc_gps, True, "top-1 global-descriptor viewpoint within r = 15 m + σ_GPS of the fix"),
+    "AnyLoc": (_anyloc, False, "top-1 global-descriptor viewpoint over the whole database"),
+    "Odometry": (_odometry, False, "odo_dx/odo_dy integrated, Sim(2)-aligned to ground truth (Umeyama)"),
+}
+
+
+def suite_methods(backends: list[str]) -> dict[str, MethodSpec]:
+    """The methods of a suite: the base ones on `backends[0]`, then SpotterGPS on every other backend."""
+    main = backends[0]
+    methods = {
+        name: MethodSpec(name, fn, main, uses_gps, f"{note} ({main} database)")
+        for name, (fn, uses_gps, note) in _BASE.items()
+    }
+    for b in backends[1:]:
+        name = f"SpotterGPS ({b})"
+        methods[name] = MethodSpec(name, _spotter_gps, b, True, f"SpotterGPS on a {b} database (feature ablation)")
+    return methods

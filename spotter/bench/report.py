@@ -1,0 +1,114 @@
+"""results.json and results.md of a suite run, in the paper's layout (Table III, Table IV, database size and cost)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from spotter.bench.runner import BenchState
+
+SCORE_HEAD = "| APE mean (m) | APE median (m) | R@3m (%) | R@5m (%) | R@10m (%) | FPS | frames |"
+SCORE_RULE = "|---:|---:|---:|---:|---:|---:|---:|"
+
+
+def _num(v: float | None, digits: int = 2) -> str:
+    return "–" if v is None else f"{v:.{digits}f}"
+
+
+def _score_cells(s: dict[str, Any]) -> str:
+    pct = [_num(None if s[k] is None else 100.0 * s[k], 1) for k in ("r3", "r5", "r10")]
+    return (
+        f"| {_num(s['ape_mean'])} | {_num(s['ape_median'])} | {' | '.join(pct)} | {_num(s['fps'], 1)} | {s['frames']} |"
+    )
+
+
+def _bytes(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
+        n /= 1024.0
+    return f"{n:.1f} GiB"
+
+
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    tmp.replace(path)
+
+
+def markdown(state: BenchState, data: dict[str, Any], plots: list[Path]) -> str:
+    """The results.md text: set-up, Table III, Table IV, database, sequences, method notes and plots."""
+    m = data["machine"]
+    lines = [
+        f"# Spotter benchmark — suite `{data['suite']}`",
+        "",
+        f"Machine: {m['cpu']}, {m['cores']} cores, {m['ram_gib']} GiB RAM, torch {m['torch']} with "
+        f"{m['torch_threads']} threads, {m['os']}; 1-min load average {m['load_avg_1m']} at the start "
+        "(the CPUs may be shared, so speeds are lower bounds).",
+        f"Wall time of this run: {state.wall_seconds:.0f} s ({state.reused['done']} runs computed, "
+        f"{state.reused['reused']} reused). All data is simulated (`spotter.sim`); APE is the horizontal position "
+        "error against ground truth, R@k the fraction of all frames within k m, FPS the localizer's own per-frame "
+        "time (image decode excluded).",
+        "",
+        "## Table III — overall accuracy and speed",
+        "",
+        f"| Method {SCORE_HEAD}",
+        f"|---{SCORE_RULE}",
+    ]
+    lines += [f"| {name} {_score_cells(s)}" for name, s in data["methods"].items()]
+    lines += ["", "## Table IV — GPS-noise ablation (white noise σ regenerated on ground truth)", ""]
+    lines += [f"| σ (m) | Method {SCORE_HEAD}", f"|---:|---{SCORE_RULE}"]
+    for sigma, per_method in data["gps_ablation"].items():
+        lines += [f"| {sigma} | {name} {_score_cells(s)}" for name, s in per_method.items()]
+    lines += ["", "## Database size and build cost", ""]
+    lines += [
+        "| City | Backend | Tiles | Viewpoints | Size | Bytes/viewpoint | Build (s) | Viewpoints/s | Built |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    for db in state.databases:
+        st = db.stats
+        per_vp = st["bytes"] / st["viewpoints"] if st["viewpoints"] else None
+        rate = st["viewpoints"] / db.build_seconds if db.build_seconds > 0 else None
+        lines.append(
+            f"| {db.city} | {db.backend} | {st['tiles']} | {st['viewpoints']} | {_bytes(st['bytes'])} | "
+            f"{_num(per_vp, 0)} | {db.build_seconds:.0f} | {_num(rate, 2)} | "
+            f"{'reused' if db.reused else 'this run'} |"
+        )
+    d = data["database"]
+    lines += [
+        "",
+        f"Main database in total (results.json `database`): {d['tiles']} tiles, {d['viewpoints']} viewpoints, "
+        f"{_bytes(d['bytes'])}, {_num(d['bytes_per_viewpoint'], 0)} bytes per viewpoint, built in "
+        f"{d['build_seconds']:.0f} s ({_num(d['viewpoints_per_second'])} viewpoints/s) through the Prefect "
+        "build flow on a local Dask cluster (server and cluster start-up included).",
+        "",
+        "## Sequences",
+        "",
+        "| Set | City | Sequences | Length (s) | Size | GPS σ (m) | GPS bias σ (m) | Multipath |",
+        "|---|---|---:|---:|---|---:|---:|---|",
+    ]
+    for name, spec in state.suite["sequences"].items():
+        g = spec["gps"]
+        lines.append(
+            f"| {name} | {spec['city']} | {spec['count']} | {spec['seconds']:g} | {spec['width']}x{spec['height']} | "
+            f"{g['sigma']:g} | {g['bias']:g} | {'yes' if g['multipath'] else 'no'} |"
+        )
+    lines += ["", "Build settings per city (overrides of the paper's defaults):", ""]
+    lines += [f"- {c}: `{json.dumps(s.get('build') or {})}`" for c, s in state.suite["cities"].items()]
+    lines += ["", "## Methods", ""]
+    lines += [f"- **{m.name}**: {m.note}." for m in state.methods.values()]
+    lines += [f"- Note: {n}." for n in state.notes]
+    lines += ["", "## Plots", ""]
+    lines += [f"![{p.stem}]({p.relative_to(state.out).as_posix()})" for p in plots]
+    return "\n".join(lines) + "\n"
+
+
+def write_report(state: BenchState, data: dict[str, Any], plots: list[Path]) -> tuple[Path, Path]:
+    """Write OUT/results.json and OUT/results.md; returns their paths."""
+    js, md = state.out / "results.json", state.out / "results.md"
+    write_json(js, data)
+    tmp = md.with_name(md.name + ".tmp")
+    tmp.write_text(markdown(state, data, plots))
+    tmp.replace(md)
+    return js, md

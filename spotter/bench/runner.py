@@ -1,0 +1,318 @@
+"""Run a suite end to end, resumably: cities -> databases -> sequences (+ GPS-σ variants) -> method runs -> scores.
+
+Layout under OUT: cities/<city>/, db/<city>-<backend>/ (catalogs), sequences/<set>/seq_NNN/ and
+sequences/<set>/sigma-<σ>/seq_NNN/, runs/<method>/<set>/<seq>/<variant>.csv, queries/ (cached descriptors).
+Every output carries a stamp (spotter.bench.stamps); one that exists with a matching key is reused.
+Building and inspecting catalogs is injected (`CatalogOps`), so this library module imports neither Prefect,
+Dask nor the catalog package: the CLI passes the real Prefect flow on a local Dask cluster and the catalog.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from spotter.bench.baselines import QueryDescriptors, describe_queries
+from spotter.bench.gps_noise import with_gps_sigma
+from spotter.bench.machine import machine_info
+from spotter.bench.methods import MethodSpec, RunInputs, suite_methods
+from spotter.bench.scoring import pooled_scores
+from spotter.bench.stamps import read_stamp, settings_key, write_stamp
+from spotter.config import SpotterConfig
+from spotter.errors import InputError, NotBuiltError
+from spotter.localize.output import write_all
+from spotter.localize.sequence import read_sequence
+from spotter.localize.tilestore import TileStore
+
+NATIVE = "native"  # the sequence as rendered (its own GPS model), as opposed to a regenerated σ variant
+
+
+@dataclass(frozen=True)
+class CatalogOps:
+    """How the runner builds and inspects a catalog folder."""
+
+    build: Callable[[Path, Path, SpotterConfig, int], dict[str, Any]]  # (city, catalog, cfg, workers) -> summary
+    verify: Callable[[Path], list[str]]  # problems found; [] when every tile checks out
+    version: Callable[[Path], int]  # the catalog version (changes with every publish)
+    stats: Callable[[Path], dict[str, int]]  # {"tiles", "viewpoints", "bytes"} over published records
+
+
+@dataclass
+class Database:
+    """One built catalog of a city with one feature backend, and what its build cost."""
+
+    city: str
+    backend: str
+    path: Path
+    key: str
+    build_seconds: float
+    reused: bool
+    catalog_version: int
+    stats: dict[str, int]
+
+
+@dataclass
+class SequenceRun:
+    """One sequence variant to run: its set, id, variant (native or sigma-σ), folder and settings key."""
+
+    set_name: str
+    seq_id: str
+    variant: str
+    folder: Path
+    key: str
+
+
+@dataclass
+class BenchState:
+    """Everything a suite run produced, for the report: databases, sequences, run CSVs, notes and timings."""
+
+    suite_name: str
+    suite: dict[str, Any]
+    out: Path
+    machine: dict[str, Any]
+    databases: list[Database] = field(default_factory=list)
+    sequences: list[SequenceRun] = field(default_factory=list)
+    runs: dict[tuple[str, str], list[tuple[Path, Path]]] = field(default_factory=dict)  # (method, variant) -> runs
+    methods: dict[str, MethodSpec] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+    reused: dict[str, int] = field(default_factory=lambda: {"done": 0, "reused": 0})
+    wall_seconds: float = 0.0
+
+
+def slug(name: str) -> str:
+    """A file-name-safe form of a method name ('SpotterGPS (sift)' -> 'spottergps-sift')."""
+    return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
+
+
+def sigma_variant(sigma: float) -> str:
+    return f"sigma-{sigma:g}"
+
+
+def _count(state: BenchState, reused: bool) -> None:
+    state.reused["reused" if reused else "done"] += 1
+
+
+def ensure_city(out: Path, name: str, spec: dict[str, Any], log: Callable[[str], None]) -> tuple[Path, str]:
+    """The city folder (built with `spotter.sim` unless a matching one exists) and its settings key."""
+    from spotter.sim.city import SimCity
+
+    folder = out / "cities" / name
+    key = settings_key({"layout": spec["layout"], "seed": spec["seed"], "bbox": spec.get("bbox")})
+    if read_stamp(folder, key) is None:
+        log(f"city {name}: building ({spec['layout']}, seed {spec['seed']})")
+        if folder.exists():
+            shutil.rmtree(folder)
+        bbox = tuple(spec["bbox"]) if spec.get("bbox") else None
+        SimCity.build(spec["layout"], seed=int(spec["seed"]), bbox=bbox).save(folder)
+        write_stamp(folder, key)
+    else:
+        log(f"city {name}: reused")
+    return folder, key
+
+
+def city_config(spec: dict[str, Any], backend: str) -> SpotterConfig:
+    """The database and localizer settings of a city: its build overrides, with this feature backend."""
+    return SpotterConfig().override(spec.get("build") or {}).override({"features": {"backend": backend}})
+
+
+def ensure_database(
+    out: Path, city: str, city_dir: Path, city_key: str, cfg: SpotterConfig, workers: int, ops: CatalogOps,
+    log: Callable[[str], None],
+) -> Database:  # fmt: skip
+    """The catalog of `city` for cfg's backend: reused when its stamp matches and every tile verifies, else built."""
+    backend = cfg.features.backend
+    path = out / "db" / f"{city}-{backend}"
+    key = settings_key({"city": city_key, "config": cfg.hash()})
+    stamp = read_stamp(path, key)
+    if stamp is not None and (path / "catalog.json").is_file() and ops.verify(path) == []:
+        version = ops.version(path)
+        log(f"database {city}-{backend}: reused (catalog version {version})")
+        return Database(city, backend, path, key, float(stamp["build_seconds"]), True, version, ops.stats(path))
+    if path.exists():
+        shutil.rmtree(path)
+    log(f"database {city}-{backend}: building with the Prefect flow ({workers} Dask workers)")
+    tic = time.perf_counter()
+    summary = ops.build(city_dir, path, cfg, workers)
+    seconds = time.perf_counter() - tic
+    if summary.get("failed"):
+        raise NotBuiltError(f"database {city}-{backend}: {len(summary['failed'])} tile(s) failed: {summary['failed']}")
+    write_stamp(path, key, build_seconds=seconds, summary=summary)
+    return Database(city, backend, path, key, seconds, False, ops.version(path), ops.stats(path))
+
+
+def ensure_sequences(
+    out: Path, set_name: str, spec: dict[str, Any], city_dir: Path, city_key: str, sigmas: list[float],
+    log: Callable[[str], None],
+) -> list[SequenceRun]:  # fmt: skip
+    """The rendered sequences of a set (rendered unless reusable) and their regenerated-GPS σ variants."""
+    from spotter.sim.city import SimCity
+    from spotter.sim.sequences import QueryCamera, write_sequences
+
+    folder = out / "sequences" / set_name
+    key = settings_key({"city": city_key, **spec})
+    if read_stamp(folder, key) is None:
+        size = f"{spec['width']}x{spec['height']}"
+        log(f"sequences {set_name}: rendering {spec['count']} x {spec['seconds']:g} s at {size}")
+        if folder.exists():
+            shutil.rmtree(folder)
+        gps = spec["gps"]
+        write_sequences(
+            SimCity.load(city_dir), folder, count=int(spec["count"]), seconds=float(spec["seconds"]),
+            gps_sigma=float(gps["sigma"]), seed=int(spec["seed"]),
+            camera=QueryCamera(width=int(spec["width"]), height=int(spec["height"])),
+            gps_bias_m=float(gps["bias"]), multipath=bool(gps["multipath"]), gps_hz=float(gps["hz"]),
+        )  # fmt: skip
+        write_stamp(folder, key)
+    else:
+        log(f"sequences {set_name}: reused")
+    runs = []
+    for i, seq_dir in enumerate(sorted(p for p in folder.glob("seq_*") if p.is_dir())):
+        runs.append(SequenceRun(set_name, seq_dir.name, NATIVE, seq_dir, settings_key([key, seq_dir.name])))
+        for sigma in sigmas:
+            dst = folder / sigma_variant(sigma) / seq_dir.name
+            vkey = settings_key([key, seq_dir.name, sigma])
+            if read_stamp(dst, vkey) is None:
+                seed = int(spec["seed"]) * 10_000 + i * 100 + int(round(sigma))
+                with_gps_sigma(seq_dir, dst, sigma, seed, float(spec["gps"]["hz"]))
+                write_stamp(dst, vkey)
+            runs.append(SequenceRun(set_name, seq_dir.name, sigma_variant(sigma), dst, vkey))
+    return runs
+
+
+def _queries(out: Path, db: Database, run: SequenceRun, cfg: SpotterConfig) -> Callable[[], QueryDescriptors]:
+    """A loader of the native sequence's query descriptors against `db` (computed once, kept as .npz)."""
+    native = run.folder if run.variant == NATIVE else run.folder.parent.parent / run.seq_id
+    path = out / "queries" / f"{db.city}-{db.backend}" / run.set_name / f"{run.seq_id}.npz"
+    key = settings_key([db.key, run.key if run.variant == NATIVE else settings_key([run.key, NATIVE])])
+    cache: list[QueryDescriptors] = []
+
+    def load() -> QueryDescriptors:
+        if cache:
+            return cache[0]
+        if read_stamp(path, key) is None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            store = TileStore.open(db.path, cfg.localizer.tile_cache_size)
+            describe_queries(store, read_sequence(native), cfg).save(path)
+            write_stamp(path, key)
+        cache.append(QueryDescriptors.load(path))
+        return cache[0]
+
+    return load
+
+
+def run_method(
+    state: BenchState, method: MethodSpec, db: Database, run: SequenceRun, cfg: SpotterConfig,
+    queries: Callable[[], QueryDescriptors], log: Callable[[str], None],
+) -> Path:  # fmt: skip
+    """One method on one sequence variant: its trajectory CSV, reused when the stamp matches."""
+    csv = state.out / "runs" / slug(method.name) / run.set_name / run.seq_id / f"{run.variant}.csv"
+    key = settings_key({"method": method.name, "db": db.key, "seq": run.key, "localizer": cfg.to_dict()})
+    if read_stamp(csv, key) is not None:
+        _count(state, True)
+        return csv
+    log(f"run {method.name} on {run.set_name}/{run.seq_id} ({run.variant})")
+    csv.parent.mkdir(parents=True, exist_ok=True)
+    inputs = RunInputs(run.folder, run.folder / "gt.csv", db.path, cfg, queries)
+    results = method.run(inputs)
+    write_all(csv, results, inputs.whole_store.epsg)
+    write_stamp(csv, key)
+    _count(state, False)
+    return csv
+
+
+def available_backends(backends: list[str], notes: list[str]) -> list[str]:
+    """The backends whose extractor can be built here; a missing optional one (ALIKED weights) gets a note."""
+    from spotter.vision.features import get_extractor
+
+    ok = []
+    for b in backends:
+        try:
+            get_extractor(b)
+        except (NotBuiltError, InputError) as exc:
+            notes.append(f"feature backend '{b}' skipped: {exc}")
+            continue
+        ok.append(b)
+    if not ok:
+        raise InputError(f"none of the suite's feature backends can run here: {', '.join(backends)}")
+    return ok
+
+
+def run_suite(
+    suite_name: str, suite: dict[str, Any], out: Path, ops: CatalogOps, log: Callable[[str], None] = print
+) -> BenchState:
+    """Build or reuse everything the suite needs, run every method on every sequence variant, keep the CSVs."""
+    tic = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    state = BenchState(suite_name, suite, out, machine_info())
+    backends = available_backends(list(suite["backends"]), state.notes)
+    state.methods = suite_methods(backends)
+    sigmas = [float(s) for s in suite["sigmas"]]
+    cities: dict[str, tuple[Path, str]] = {}
+    dbs: dict[tuple[str, str], Database] = {}
+    for name, spec in suite["cities"].items():
+        cities[name] = ensure_city(out, name, spec, log)
+        for b in backends:
+            cfg = city_config(spec, b)
+            db = ensure_database(out, name, *cities[name], cfg, int(suite.get("workers", 2)), ops, log)
+            dbs[(name, b)] = db
+            state.databases.append(db)
+    for set_name, spec in suite["sequences"].items():
+        city = spec["city"]
+        runs = ensure_sequences(out, set_name, spec, *cities[city], sigmas, log)
+        state.sequences += runs
+        for run in runs:
+            for method in state.methods.values():
+                if run.variant != NATIVE and not method.uses_gps:
+                    continue
+                db = dbs[(city, method.backend)]
+                cfg = city_config(suite["cities"][city], method.backend)
+                csv = run_method(state, method, db, run, cfg, _queries(out, db, run, cfg), log)
+                state.runs.setdefault((method.name, run.variant), []).append((csv, run.folder / "gt.csv"))
+    state.wall_seconds = time.perf_counter() - tic
+    return state
+
+
+def database_summary(dbs: list[Database]) -> dict[str, Any]:
+    """The results.json `database` record over the given catalogs: sizes from the catalog, cost from the build."""
+    viewpoints = tiles = size = 0
+    seconds = 0.0
+    for db in dbs:
+        tiles += db.stats["tiles"]
+        viewpoints += db.stats["viewpoints"]
+        size += db.stats["bytes"]
+        seconds += db.build_seconds
+    return {
+        "viewpoints": viewpoints,
+        "tiles": tiles,
+        "bytes": size,
+        "bytes_per_viewpoint": size / viewpoints if viewpoints else None,
+        "build_seconds": seconds,
+        "viewpoints_per_second": viewpoints / seconds if seconds > 0 else None,
+    }
+
+
+def results(state: BenchState) -> dict[str, Any]:
+    """results.json: the suite, the machine, pooled scores per method, the GPS-σ ablation and the database cost."""
+    main_backend = next(iter(state.methods.values())).backend
+    ablation = {}
+    for sigma in state.suite["sigmas"]:
+        variant = sigma_variant(float(sigma))
+        ablation[f"{float(sigma):g}"] = {
+            name: pooled_scores(state.runs[(name, variant)])
+            for name, m in state.methods.items()
+            if m.uses_gps and (name, variant) in state.runs
+        }
+    return {
+        "suite": state.suite_name,
+        "machine": state.machine,
+        "methods": {
+            name: pooled_scores(state.runs[(name, NATIVE)]) for name in state.methods if (name, NATIVE) in state.runs
+        },
+        "gps_ablation": ablation,
+        "database": database_summary([d for d in state.databases if d.backend == main_backend]),
+    }

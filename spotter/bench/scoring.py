@@ -1,0 +1,55 @@
+"""Scores pooled over several sequences: every ground-truth frame of every sequence counts once.
+
+Per-sequence errors come from spotter.eval (the same APE and FPS as `spotter evaluate`); pooling keeps the
+paper's definitions: APE mean/median over frames with an estimate, R@k over all frames, FPS = frames / time.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from spotter.eval.metrics import THRESHOLDS_M, frame_errors
+from spotter.eval.trajectory import read_trajectory
+from spotter.localize.sequence import read_ground_truth
+
+SCORE_KEYS = ("ape_mean", "ape_median", "r3", "r5", "r10", "fps", "frames")
+
+
+def sequence_errors(pred_csv: Path, gt_csv: Path) -> tuple[np.ndarray, list[float]]:
+    """APE per ground-truth frame (NaN where no estimate) and the per-frame processing times (ms) of one run."""
+    rows = read_trajectory(pred_csv)
+    ape = frame_errors(rows, read_ground_truth(gt_csv)).ape
+    return ape, [p.ms_total for p in rows if p.ms_total is not None]
+
+
+def pooled_scores(runs: list[tuple[Path, Path]]) -> dict[str, Any]:
+    """The results.json record of one method over (trajectory CSV, gt.csv) pairs; fps None where nothing is timed."""
+    apes, ms = [], []
+    for pred, gt in runs:
+        ape, times = sequence_errors(pred, gt)
+        apes.append(ape)
+        ms += times
+    ape = np.concatenate(apes) if apes else np.zeros(0)
+    ok = ape[~np.isnan(ape)]
+    n = len(ape)
+    recalls = [float(np.sum(ok <= th) / n) if n else 0.0 for th in THRESHOLDS_M]
+    total_s = sum(ms) / 1000.0
+    return {
+        "ape_mean": float(ok.mean()) if len(ok) else None,
+        "ape_median": float(np.median(ok)) if len(ok) else None,
+        "r3": recalls[0],
+        "r5": recalls[1],
+        "r10": recalls[2],
+        "fps": len(ms) / total_s if total_s > 0 else None,
+        "frames": n,
+    }
+
+
+def pooled_apes(runs: list[tuple[Path, Path]]) -> np.ndarray:
+    """All per-frame APEs of a method (frames without an estimate left out), for the CDF plot."""
+    out = [sequence_errors(pred, gt)[0] for pred, gt in runs]
+    ape = np.concatenate(out) if out else np.zeros(0)
+    return ape[~np.isnan(ape)]

@@ -1,0 +1,126 @@
+"""Named benchmark suites as plain configuration dicts (like hloc's confs): cities, sequences, backends, σ levels.
+
+A suite dict has
+- `cities`: name -> {layout, seed, bbox (W,S,E,N or None), build (SpotterConfig overrides for the database)};
+- `sequences`: name -> {city, count, seconds, seed, width, height, gps: {sigma, bias, multipath, hz}};
+- `backends`: local-feature backends a database is built with (the first is Spotter's; the others are the
+  feature-backend ablation of SpotterGPS);
+- `sigmas`: the GPS-noise ablation levels in metres (white noise only, regenerated on the ground truth);
+- `workers`: Dask worker processes of each database build.
+GPS quality differs per layout as in the paper's Table I: open streets with good fixes, a medium grid, and
+narrow canyons with multipath.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+from spotter.errors import InputError
+
+# a lighter database than the paper's defaults so the small suites finish in minutes on two cores
+FAST_BUILD: dict[str, Any] = {
+    "sampling": {"spacing_m": 30.0, "views_segment": 4, "views_intersection": 8},
+    "imagery": {"width": 480, "height": 360},
+    "features": {"db_max_keypoints": 1024},
+    "global_desc": {"clusters": 16, "pca_dim": 0, "codebook_samples": 12000, "codebook_images": 16},
+}
+TINY_BUILD: dict[str, Any] = {
+    "sampling": {"spacing_m": 30.0, "views_segment": 4, "views_intersection": 4},
+    "imagery": {"width": 320, "height": 240},
+    "features": {"db_max_keypoints": 512},
+    "global_desc": {"clusters": 8, "pca_dim": 0, "codebook_samples": 4000, "codebook_images": 8},
+}
+GPS_GOOD = {"sigma": 2.5, "bias": 1.0, "multipath": False, "hz": 1.0}
+GPS_MEDIUM = {"sigma": 4.0, "bias": 2.0, "multipath": True, "hz": 1.0}
+GPS_POOR = {"sigma": 7.0, "bias": 3.0, "multipath": True, "hz": 1.0}
+SIGMAS = [0.0, 5.0, 10.0, 20.0, 30.0]
+HELSINKI_SMALL = [24.9400, 60.1650, 24.9460, 60.1685]  # a few central Helsinki blocks
+HELSINKI_TINY = [24.9420, 60.1660, 24.9445, 60.1675]
+
+SUITES: dict[str, dict[str, Any]] = {
+    "smoke": {
+        "cities": {"helsinki-tiny": {"layout": "helsinki", "seed": 0, "bbox": HELSINKI_TINY, "build": TINY_BUILD}},
+        "sequences": {
+            "helsinki-tiny": {
+                "city": "helsinki-tiny",
+                "count": 1,
+                "seconds": 8.0,
+                "seed": 1,
+                "width": 320,
+                "height": 180,
+                "gps": GPS_MEDIUM,
+            },
+        },  # fmt: skip
+        "backends": ["xfeat"],
+        "sigmas": [0.0, 30.0],
+        "workers": 1,
+    },
+    "quick": {
+        "cities": {"helsinki-small": {"layout": "helsinki", "seed": 0, "bbox": HELSINKI_SMALL, "build": FAST_BUILD}},
+        "sequences": {
+            "helsinki-small": {
+                "city": "helsinki-small",
+                "count": 2,
+                "seconds": 24.0,
+                "seed": 1,
+                "width": 640,
+                "height": 360,
+                "gps": GPS_MEDIUM,
+            },
+        },  # fmt: skip
+        "backends": ["xfeat", "sift"],
+        "sigmas": SIGMAS,
+        "workers": 2,
+    },
+    "paper": {
+        "cities": {
+            "helsinki": {"layout": "helsinki", "seed": 0, "bbox": None, "build": {}},
+            "eixample": {"layout": "eixample", "seed": 0, "bbox": None, "build": {}},
+            "oldtown": {"layout": "oldtown", "seed": 0, "bbox": None, "build": {}},
+        },
+        "sequences": {
+            "helsinki": {
+                "city": "helsinki",
+                "count": 2,
+                "seconds": 120.0,
+                "seed": 11,
+                "width": 640,
+                "height": 360,
+                "gps": GPS_GOOD,
+            },
+            "eixample": {
+                "city": "eixample",
+                "count": 2,
+                "seconds": 120.0,
+                "seed": 12,
+                "width": 640,
+                "height": 360,
+                "gps": GPS_MEDIUM,
+            },
+            "oldtown": {
+                "city": "oldtown",
+                "count": 2,
+                "seconds": 120.0,
+                "seed": 13,
+                "width": 640,
+                "height": 360,
+                "gps": GPS_POOR,
+            },
+        },  # fmt: skip
+        "backends": ["xfeat", "sift", "aliked"],
+        "sigmas": SIGMAS,
+        "workers": 2,
+    },
+}
+
+
+def get_suite(name: str) -> dict[str, Any]:
+    """A deep copy of the named suite (callers may edit it); an unknown name is an InputError listing the choices."""
+    if name not in SUITES:
+        raise InputError(f"unknown suite '{name}' (choose from {', '.join(SUITES)})")
+    suite = copy.deepcopy(SUITES[name])
+    for seq_name, seq in suite["sequences"].items():
+        if seq["city"] not in suite["cities"]:
+            raise InputError(f"suite '{name}': sequence set '{seq_name}' names unknown city '{seq['city']}'")
+    return suite

@@ -1,0 +1,183 @@
+"""`spotter bench`: the smoke suite end to end through the CLI, resumability, and the baselines' arithmetic."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from spotter.bench.baselines import gps_only, odometry_only, umeyama_sim2
+from spotter.bench.gps_noise import with_gps_sigma
+from spotter.bench.stamps import read_stamp, settings_key, write_stamp
+from spotter.bench.suites import SUITES, get_suite
+from spotter.errors import InputError
+from spotter.geo import Projector
+from spotter.localize.sequence import read_sequence
+
+SCORE_KEYS = {"ape_mean", "ape_median", "r3", "r5", "r10", "fps", "frames"}
+DB_KEYS = {"viewpoints", "tiles", "bytes", "bytes_per_viewpoint", "build_seconds", "viewpoints_per_second"}
+EPSG = 32635  # Helsinki's UTM zone
+ORIGIN = (385_000.0, 6_672_000.0)
+
+
+def _write_sequence(folder: Path, xy: np.ndarray, gps_every: int = 5, odo: np.ndarray | None = None) -> None:
+    """A minimal sequence folder on a known track: frames.csv (GPS every `gps_every` frames), gt.csv, camera.json."""
+    proj = Projector(EPSG)
+    (folder / "frames").mkdir(parents=True)
+    cv2.imwrite(str(folder / "frames" / "grey.jpg"), np.full((48, 64, 3), 128, np.uint8))
+    (folder / "camera.json").write_text(json.dumps({"width": 64, "height": 48, "fx": 50, "fy": 50, "cx": 32, "cy": 24}))
+    lat, lon = proj.to_latlon(xy[:, 0], xy[:, 1])
+    with open(folder / "frames.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["frame", "t", "image", "gps_lat", "gps_lon", "gps_sigma", "odo_dx", "odo_dy"])
+        for k in range(len(xy)):
+            fix = [f"{lat[k]:.9f}", f"{lon[k]:.9f}", "4.00"] if k % gps_every == 0 else ["", "", ""]
+            step = ["", ""] if odo is None or k == 0 else [f"{odo[k, 0]:.6f}", f"{odo[k, 1]:.6f}"]
+            w.writerow([k, f"{0.2 * k:.3f}", "frames/grey.jpg", *fix, *step])
+    with open(folder / "gt.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["frame", "t", "lat", "lon", "heading_deg"])
+        for k in range(len(xy)):
+            w.writerow([k, f"{0.2 * k:.3f}", f"{lat[k]:.9f}", f"{lon[k]:.9f}", "90.0"])
+
+
+def _track(n: int = 50) -> np.ndarray:
+    """A walk east at 1.4 m/s (5 FPS) that turns north halfway."""
+    steps = np.tile([[0.28, 0.0]], (n, 1))
+    steps[n // 2 :] = [0.0, 0.28]
+    steps[0] = 0.0
+    return np.asarray(ORIGIN) + np.cumsum(steps, axis=0)
+
+
+def test_suites_are_named_dicts_with_the_paper_layouts_and_sigmas():
+    assert set(SUITES) == {"smoke", "quick", "paper"}
+    paper = get_suite("paper")
+    assert {c["layout"] for c in paper["cities"].values()} == {"helsinki", "eixample", "oldtown"}
+    assert sum(s["count"] for s in paper["sequences"].values()) >= 6
+    assert min(s["seconds"] for s in paper["sequences"].values()) >= 120
+    assert paper["sigmas"] == [0.0, 5.0, 10.0, 20.0, 30.0]
+    sig = sorted(s["gps"]["sigma"] for s in paper["sequences"].values())
+    assert sig[0] < sig[-1]  # GPS quality differs per layout
+    with pytest.raises(InputError, match="unknown suite 'huge' \\(choose from smoke, quick, paper\\)"):
+        get_suite("huge")
+
+
+def test_stamps_reuse_only_matching_keys(tmp_path):
+    out = tmp_path / "thing"
+    out.mkdir()
+    key = settings_key({"a": 1, "b": [2, 3]})
+    assert key == settings_key({"b": [2, 3], "a": 1})  # key order does not matter
+    assert read_stamp(out, key) is None
+    write_stamp(out, key, build_seconds=12.5)
+    assert read_stamp(out, key)["build_seconds"] == 12.5
+    assert read_stamp(out, settings_key({"a": 2})) is None
+
+
+def test_gps_only_holds_the_last_fix(tmp_path):
+    xy = _track(12)
+    _write_sequence(tmp_path / "s", xy, gps_every=5)
+    res = gps_only(read_sequence(tmp_path / "s"), EPSG)
+    assert [r.status for r in res[:6]] == ["gps_fix", "gps_held", "gps_held", "gps_held", "gps_held", "gps_fix"]
+    for k, r in enumerate(res):
+        held = xy[(k // 5) * 5]
+        assert math.hypot(r.easting - held[0], r.northing - held[1]) < 0.01
+
+
+def test_umeyama_recovers_a_known_similarity():
+    rng = np.random.default_rng(0)
+    src = rng.normal(0, 20, (30, 2))
+    a = math.radians(37.0)
+    R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    dst = 1.2 * src @ R.T + [100.0, -50.0]
+    s, R_est, t = umeyama_sim2(src, dst)
+    assert s == pytest.approx(1.2, abs=1e-9)
+    np.testing.assert_allclose(R_est, R, atol=1e-9)
+    np.testing.assert_allclose(t, [100.0, -50.0], atol=1e-7)
+
+
+def test_odometry_only_is_aligned_to_ground_truth(tmp_path):
+    xy = _track(40)
+    a = math.radians(30.0)  # the odometry frame is rotated against east-north
+    R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    odo = np.diff(xy, axis=0, prepend=xy[:1]) @ R.T
+    _write_sequence(tmp_path / "s", xy, odo=odo)
+    seq = read_sequence(tmp_path / "s")
+    from spotter.localize.sequence import read_ground_truth
+
+    res = odometry_only(seq, read_ground_truth(tmp_path / "s" / "gt.csv"), EPSG)
+    err = [math.hypot(r.easting - p[0], r.northing - p[1]) for r, p in zip(res, xy, strict=True)]
+    assert max(err) < 0.01  # drift-free odometry in a rotated frame aligns exactly
+
+
+def test_gps_sigma_variant_has_white_noise_of_that_sigma(tmp_path):
+    xy = _track(400)
+    _write_sequence(tmp_path / "src", xy, gps_every=1)
+    dst = with_gps_sigma(tmp_path / "src", tmp_path / "dst", 10.0, seed=7, rate_hz=5.0)
+    assert (dst / "frames").is_symlink() and (dst / "gt.csv").is_file()
+    seq = read_sequence(dst)
+    proj = Projector(EPSG)
+    fixes = np.array([proj.to_utm(f.gps.lat, f.gps.lon) for f in seq.frames])
+    err = fixes - xy
+    assert abs(err.mean()) < 1.5  # zero-mean (no bias)
+    assert np.std(err) == pytest.approx(10.0, rel=0.1)
+    assert {f.gps.sigma_m for f in seq.frames} == {10.0}
+    again = with_gps_sigma(tmp_path / "src", tmp_path / "dst2", 10.0, seed=7, rate_hz=5.0)
+    assert (again / "frames.csv").read_text() == (dst / "frames.csv").read_text()  # deterministic
+    zero = read_sequence(with_gps_sigma(tmp_path / "src", tmp_path / "dst0", 0.0, seed=7, rate_hz=1.0))
+    has = [f.gps is not None for f in zero.frames]
+    assert sum(has) == 80  # 1 Hz on a 5 FPS sequence of 80 s
+    f0 = zero.frames[0].gps
+    e, n = proj.to_utm(f0.lat, f0.lon)
+    assert math.hypot(e - xy[0, 0], n - xy[0, 1]) < 0.01
+
+
+def _check_scores(s: dict) -> None:
+    assert set(s) == SCORE_KEYS
+    assert s["frames"] > 0
+    for k in ("r3", "r5", "r10"):
+        assert 0.0 <= s[k] <= 1.0
+    for k in ("ape_mean", "ape_median", "fps"):
+        assert s[k] is None or math.isfinite(s[k])
+
+
+@pytest.mark.slow
+def test_smoke_suite_end_to_end_and_reused(run_cli, tmp_path):
+    out = tmp_path / "bench"
+    r = run_cli("bench", "--suite", "smoke", "--out", out)
+    assert r.code == 0, r.err
+    assert (out / "results.json").is_file() and (out / "results.md").is_file()
+    pngs = sorted((out / "plots").glob("*.png"))
+    assert {p.name for p in pngs} >= {"ape-vs-sigma.png", "ape-cdf.png", "trajectory-helsinki-tiny-seq_000.png"}
+    data = json.loads((out / "results.json").read_text())
+    assert set(data) == {"suite", "machine", "methods", "gps_ablation", "database"}
+    assert data["suite"] == "smoke"
+    assert {"cpu", "cores", "ram_gib", "torch_threads"} <= set(data["machine"])
+    assert set(data["methods"]) == {"SpotterGPS", "Spotter", "GPS only", "AnyLocGPS", "AnyLoc", "Odometry"}
+    for s in data["methods"].values():
+        _check_scores(s)
+    assert data["methods"]["SpotterGPS"]["fps"] > 0
+    assert set(data["gps_ablation"]) == {"0", "30"}
+    for per in data["gps_ablation"].values():
+        assert set(per) == {"SpotterGPS", "GPS only", "AnyLocGPS"}
+        for s in per.values():
+            _check_scores(s)
+    assert data["gps_ablation"]["0"]["GPS only"]["ape_mean"] < data["gps_ablation"]["30"]["GPS only"]["ape_mean"]
+    db = data["database"]
+    assert set(db) == DB_KEYS and db["tiles"] >= 1 and db["viewpoints"] > 0
+    assert db["bytes_per_viewpoint"] == pytest.approx(db["bytes"] / db["viewpoints"])
+    md = (out / "results.md").read_text()
+    assert "Table III" in md and "Table IV" in md and "first ground-truth position" in md
+
+    catalog = out / "db" / "helsinki-tiny-xfeat"
+    before = (json.loads((catalog / "catalog.json").read_text())["version"], (catalog / "catalog.parquet").read_bytes())
+    r2 = run_cli("bench", "--suite", "smoke", "--out", out)
+    assert r2.code == 0, r2.err
+    assert "database helsinki-tiny-xfeat: reused" in r2.err
+    after = (json.loads((catalog / "catalog.json").read_text())["version"], (catalog / "catalog.parquet").read_bytes())
+    assert after == before  # no rebuild: same catalog version and records
+    assert json.loads((out / "results.json").read_text())["methods"] == data["methods"]  # runs reused, not redone
