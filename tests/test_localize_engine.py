@@ -226,7 +226,7 @@ def test_gps_mode_statuses_for_frames_that_cannot_localize(world, tile):
     black = np.zeros((360, 640, 3), np.uint8)
     r = loc.process(FrameInput("1", 0.2, black, (truth[1][0], truth[1][1], 5.0)))
     assert r.status == "predicted_only"
-    assert (r.easting, r.northing) == (truth[1][0], truth[1][1])  # no state: the GPS fix is the estimate
+    assert r.easting is None and r.gps_easting == truth[1][0]  # no filter yet: no estimate, the fix is reported
     far = loc.process(FrameInput("2", 0.4, frames[2][2], (E0 + 5000, N0, 5.0)))
     assert far.status == "no_candidates"
     ok = loc.process(FrameInput("3", 0.6, frames[2][2], (truth[2][0], truth[2][1], 5.0)))

@@ -50,7 +50,8 @@ class FrameInput:
 
 @dataclass
 class FrameResult:
-    """The per-frame output record (position is the filtered estimate; pnp_* the raw PnP position)."""
+    """The per-frame output record: position is the filtered estimate (None before the filter's first fix),
+    pnp_* the raw PnP position of this frame, gps_* the frame's own GPS fix."""
 
     frame: str
     t: float
@@ -246,7 +247,9 @@ class Localizer:
                 mask &= self._street_mask(index, centre, r)
             else:
                 mask &= retrieval.heading_mask(index, motion.heading_deg, self.cfg.heading_max_dev_deg)
-            rows, sims = retrieval.top_k(index, mask, gdesc, self.cfg.top_k)
+            # until the filter holds a first position (acquisition), look at a wider pool of candidates
+            k = self.cfg.top_k if self.kf is not None else self.cfg.cold_start_top_k
+            rows, sims = retrieval.top_k(index, mask, gdesc, k)
         ms["retrieval"] = _ms(tic)
         if len(rows) == 0:
             return _Attempt("no_candidates")
@@ -322,9 +325,7 @@ class Localizer:
     def _record(self, fin: FrameInput, status: str, pnp: PnpResult | None, tried: int, sigma_r, ms) -> FrameResult:
         if self.kf is not None:
             e, n = float(self.kf.x[0]), float(self.kf.x[1])
-        elif self.mode == "gps" and self.last_fix is not None:
-            e, n = float(self.last_fix[1]), float(self.last_fix[2])
-        else:
+        else:  # no filtered estimate exists before the first accepted localization (the fix is in gps_*)
             e = n = None
         return FrameResult(
             frame=fin.frame,
