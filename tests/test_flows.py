@@ -316,3 +316,16 @@ def test_osm_region_with_sim_imagery_fails_before_any_server_starts(tmp_path, ru
         res.err.strip().splitlines()[-1]
         == "spotter: error: imagery 'sim' needs a simulated city (use --region, not --osm)"
     )
+
+
+@pytest.mark.slow
+def test_refresh_cli_on_a_current_catalog_builds_nothing(built, tmp_path, run_cli):
+    root = tmp_path / "cat"
+    shutil.copytree(built[0], root)
+    before = Catalog.open(root).version
+    res = run_cli("refresh", "--catalog", root)
+    assert res.code == 0, res.err
+    assert json.loads(res.out) == {"stale": {}, "builds": []} and Catalog.open(root).version == before
+    (tmp_path / "bad.yaml").write_text("tiles: [1, 2")
+    res = run_cli("refresh", "--catalog", root, "--config", tmp_path / "bad.yaml")
+    assert res.code == 2 and "is not valid YAML" in res.err and "Prefect UI" not in res.err
