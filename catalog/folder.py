@@ -225,10 +225,11 @@ class Catalog:
         return version
 
     def clean_staging(self, older_than_s: float = 3600.0) -> int:
-        """Remove staging files left by crashed attempts (older than `older_than_s`, so live builds keep theirs)."""
+        """Remove staging files left by crashed attempts (older than `older_than_s`, so live builds keep theirs):
+        staged tiles never published and the hidden temp files of writes killed midway."""
         removed = 0
         cutoff = datetime.now(UTC).timestamp() - older_than_s
-        for path in self.staging_dir.glob("*.zarr.zip"):
+        for path in [*self.staging_dir.glob("*.zarr.zip"), *self.staging_dir.glob(".*.tmp")]:
             if path.stat().st_mtime < cutoff:
                 path.unlink(missing_ok=True)
                 removed += 1
