@@ -136,6 +136,16 @@ def test_gps_sigma_variant_has_white_noise_of_that_sigma(tmp_path):
     assert math.hypot(e - xy[0, 0], n - xy[0, 1]) < 0.01
 
 
+def test_bench_cli_refuses_bad_suite_and_out_in_one_line(run_cli, tmp_path):
+    r = run_cli("bench", "--suite", "huge", "--out", tmp_path / "o")
+    assert r.code == 2
+    assert r.err.strip() == "spotter: error: unknown suite 'huge' (choose from smoke, quick, paper)"
+    (tmp_path / "file").write_text("x")
+    r = run_cli("bench", "--suite", "smoke", "--out", tmp_path / "file")
+    assert r.code == 2
+    assert r.err.strip() == f"spotter: error: --out must be a folder, got the file {tmp_path / 'file'}"
+
+
 def _check_scores(s: dict) -> None:
     assert set(s) == SCORE_KEYS
     assert s["frames"] > 0

@@ -22,7 +22,7 @@ from spotter.bench.gps_noise import with_gps_sigma
 from spotter.bench.machine import machine_info
 from spotter.bench.methods import MethodSpec, RunInputs, suite_methods
 from spotter.bench.scoring import pooled_scores
-from spotter.bench.stamps import read_stamp, settings_key, write_stamp
+from spotter.bench.stamps import read_stamp, settings_key, stamp_path, write_stamp
 from spotter.config import SpotterConfig
 from spotter.errors import InputError, NotBuiltError
 from spotter.localize.output import write_all
@@ -122,9 +122,12 @@ def city_config(spec: dict[str, Any], backend: str) -> SpotterConfig:
 
 def ensure_database(
     out: Path, city: str, city_dir: Path, city_key: str, cfg: SpotterConfig, workers: int, ops: CatalogOps,
-    log: Callable[[str], None],
+    notes: list[str], log: Callable[[str], None],
 ) -> Database:  # fmt: skip
-    """The catalog of `city` for cfg's backend: reused when its stamp matches and every tile verifies, else built."""
+    """The catalog of `city` for cfg's backend: reused when its stamp matches and every tile verifies, else built.
+
+    A build with failed tiles keeps its published tiles, adds a note and writes no stamp (the next run resumes).
+    """
     backend = cfg.features.backend
     path = out / "db" / f"{city}-{backend}"
     key = settings_key({"city": city_key, "config": cfg.hash()})
@@ -133,15 +136,19 @@ def ensure_database(
         version = ops.version(path)
         log(f"database {city}-{backend}: reused (catalog version {version})")
         return Database(city, backend, path, key, float(stamp["build_seconds"]), True, version, ops.stats(path))
-    if path.exists():
-        shutil.rmtree(path)
+    if stamp_path(path).is_file():
+        shutil.rmtree(path)  # built with other settings: start over (no stamp = interrupted: the flow resumes it)
     log(f"database {city}-{backend}: building with the Prefect flow ({workers} Dask workers)")
     tic = time.perf_counter()
     summary = ops.build(city_dir, path, cfg, workers)
     seconds = time.perf_counter() - tic
     if summary.get("failed"):
-        raise NotBuiltError(f"database {city}-{backend}: {len(summary['failed'])} tile(s) failed: {summary['failed']}")
-    write_stamp(path, key, build_seconds=seconds, summary=summary)
+        # the published tiles are used; no stamp, so the next run retries only the failed tiles
+        notes.append(f"database {city}-{backend}: {len(summary['failed'])} tile(s) failed and were left out: "
+                     f"{summary['failed']}")  # fmt: skip
+        log(notes[-1])
+    else:
+        write_stamp(path, key, build_seconds=seconds, summary=summary)
     return Database(city, backend, path, key, seconds, False, ops.version(path), ops.stats(path))
 
 
@@ -258,7 +265,7 @@ def run_suite(
         cities[name] = ensure_city(out, name, spec, log)
         for b in backends:
             cfg = city_config(spec, b)
-            db = ensure_database(out, name, *cities[name], cfg, int(suite.get("workers", 2)), ops, log)
+            db = ensure_database(out, name, *cities[name], cfg, int(suite.get("workers", 2)), ops, state.notes, log)
             dbs[(name, b)] = db
             state.databases.append(db)
     for set_name, spec in suite["sequences"].items():

@@ -62,7 +62,7 @@ SUITES: dict[str, dict[str, Any]] = {
             "helsinki-small": {
                 "city": "helsinki-small",
                 "count": 2,
-                "seconds": 24.0,
+                "seconds": 20.0,
                 "seed": 1,
                 "width": 640,
                 "height": 360,

@@ -10,6 +10,7 @@ from typing import Any
 import typer
 
 from spotter.config import SpotterConfig
+from spotter.errors import InputError
 
 
 def _build_with_flow(city_dir: Path, catalog_dir: Path, cfg: SpotterConfig, workers: int) -> dict[str, Any]:
@@ -55,6 +56,8 @@ def bench(
     from spotter.bench.suites import get_suite
 
     definition = get_suite(suite)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out must be a folder, got the file {out}")
     t0 = time.perf_counter()
 
     def log(msg: str) -> None:
