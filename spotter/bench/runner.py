@@ -58,13 +58,19 @@ class Database:
 
 @dataclass
 class SequenceRun:
-    """One sequence variant to run: its set, id, variant (native or sigma-σ), folder and settings key."""
+    """One sequence variant to run: its set, id, variant (native or sigma-σ), folder and settings key.
+
+    `native` / `native_key` name the rendered sequence it derives from (itself for the native variant): the
+    variants share its frames, so frame-only results such as query descriptors are keyed on it.
+    """
 
     set_name: str
     seq_id: str
     variant: str
     folder: Path
     key: str
+    native: Path
+    native_key: str
 
 
 @dataclass
@@ -179,7 +185,8 @@ def ensure_sequences(
         log(f"sequences {set_name}: reused")
     runs = []
     for i, seq_dir in enumerate(sorted(p for p in folder.glob("seq_*") if p.is_dir())):
-        runs.append(SequenceRun(set_name, seq_dir.name, NATIVE, seq_dir, settings_key([key, seq_dir.name])))
+        native_key = settings_key([key, seq_dir.name])
+        runs.append(SequenceRun(set_name, seq_dir.name, NATIVE, seq_dir, native_key, seq_dir, native_key))
         for sigma in sigmas:
             dst = folder / sigma_variant(sigma) / seq_dir.name
             vkey = settings_key([key, seq_dir.name, sigma])
@@ -187,15 +194,14 @@ def ensure_sequences(
                 seed = int(spec["seed"]) * 10_000 + i * 100 + int(round(sigma))
                 with_gps_sigma(seq_dir, dst, sigma, seed, float(spec["gps"]["hz"]))
                 write_stamp(dst, vkey)
-            runs.append(SequenceRun(set_name, seq_dir.name, sigma_variant(sigma), dst, vkey))
+            runs.append(SequenceRun(set_name, seq_dir.name, sigma_variant(sigma), dst, vkey, seq_dir, native_key))
     return runs
 
 
 def _queries(out: Path, db: Database, run: SequenceRun, cfg: SpotterConfig) -> Callable[[], QueryDescriptors]:
     """A loader of the native sequence's query descriptors against `db` (computed once, kept as .npz)."""
-    native = run.folder if run.variant == NATIVE else run.folder.parent.parent / run.seq_id
     path = out / "queries" / f"{db.city}-{db.backend}" / run.set_name / f"{run.seq_id}.npz"
-    key = settings_key([db.key, run.key if run.variant == NATIVE else settings_key([run.key, NATIVE])])
+    key = settings_key([db.key, run.native_key, cfg.features.query_max_keypoints])
     cache: list[QueryDescriptors] = []
 
     def load() -> QueryDescriptors:
@@ -204,7 +210,7 @@ def _queries(out: Path, db: Database, run: SequenceRun, cfg: SpotterConfig) -> C
         if read_stamp(path, key) is None:
             path.parent.mkdir(parents=True, exist_ok=True)
             store = TileStore.open(db.path, cfg.localizer.tile_cache_size)
-            describe_queries(store, read_sequence(native), cfg).save(path)
+            describe_queries(store, read_sequence(run.native), cfg).save(path)
             write_stamp(path, key)
         cache.append(QueryDescriptors.load(path))
         return cache[0]
