@@ -74,7 +74,10 @@ def check_resume(root: Path) -> dict:
     after = {r.tile_id: (r.version, r.sha256) for r in cat.records()}
     assert {t: after[t] for t in before} == before  # nothing that was done is rebuilt
     check_consistent(cat)
-    assert list(cat.staging_dir.glob("*.zarr.zip")) == []
+    # a killed attempt may leave a staged file nobody publishes; the age-based clean-up removes it harmlessly
+    cat.clean_staging(older_than_s=0)
+    assert list(cat.staging_dir.iterdir()) == []
+    check_consistent(cat)
     return summary
 
 
@@ -260,7 +263,10 @@ def test_staging_leftovers_of_a_killed_attempt_are_never_published(cat):
     """A staging file from a crashed attempt (old, never checksummed into a record) is cleaned, not published."""
     leftover = cat.staging_path(TIDS[0], "crashed")
     leftover.write_bytes(b"PK\x03\x04 half a tile")
-    os.utime(leftover, (time.time() - 7200, time.time() - 7200))
+    half = cat.staging_dir / f".{leftover.name}.k1l2.tmp"  # write_tile's temp name, process killed mid-write
+    half.write_bytes(b"PK\x03\x04")
+    for path in (leftover, half):
+        os.utime(path, (time.time() - 7200, time.time() - 7200))
     fresh = _stage(cat, TIDS[1], 3)  # a live attempt of another build: younger than an hour, kept
-    assert cat.clean_staging() == 1 and not leftover.exists() and fresh.path.exists()
+    assert cat.clean_staging() == 2 and not leftover.exists() and not half.exists() and fresh.path.exists()
     assert cat.verify() == [] and np.all([r.version == 1 for r in cat.records()])
