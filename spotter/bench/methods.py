@@ -80,22 +80,33 @@ def _odometry(inp: RunInputs) -> list[FrameResult]:
     return baselines.odometry_only(inp.seq, inp.truth, inp.whole_store.epsg)
 
 
-_BASE: dict[str, tuple[Callable[[RunInputs], list[FrameResult]], bool, str]] = {
-    "SpotterGPS": (_spotter_gps, True, "`spotter localize --mode gps`"),
-    "Spotter": (_spotter_free, False, "`--mode free`, GPS-free, started from the first ground-truth position"),
-    "GPS only": (_gps_only, True, "raw GPS fixes, held between fixes"),
-    "AnyLocGPS": (_anyloc_gps, True, "top-1 global-descriptor viewpoint within r = 15 m + σ_GPS of the fix"),
-    "AnyLoc": (_anyloc, False, "top-1 global-descriptor viewpoint over the whole database"),
-    "Odometry": (_odometry, False, "odo_dx/odo_dy integrated, Sim(2)-aligned to ground truth (Umeyama)"),
-}
+# name -> (runner, uses GPS, uses the database's features, note)
+_BASE: dict[str, tuple[Callable[[RunInputs], list[FrameResult]], bool, bool, str]] = {
+    "SpotterGPS": (_spotter_gps, True, True, "`spotter localize --mode gps`"),
+    "Spotter": (
+        _spotter_free, False, True,
+        "`spotter localize --mode free`: GPS-free, started from the first ground-truth position as a known start",
+    ),
+    "GPS only": (_gps_only, True, False, "raw GPS fixes, held between fixes"),
+    "AnyLocGPS": (
+        _anyloc_gps, True, True,
+        "top-1 global-descriptor viewpoint within r = 15 m + σ_GPS of the latest fix, output at its position",
+    ),
+    "AnyLoc": (_anyloc, False, True, "top-1 global-descriptor viewpoint over the whole database (no prior)"),
+    "Odometry": (
+        _odometry, False, False,
+        "odo_dx/odo_dy integrated from the start, then Sim(2)-aligned to the ground truth (Umeyama) as the paper "
+        "aligns VO; the alignment sees the ground truth, so this is an optimistic bound",
+    ),
+}  # fmt: skip
 
 
 def suite_methods(backends: list[str]) -> dict[str, MethodSpec]:
     """The methods of a suite: the base ones on `backends[0]`, then SpotterGPS on every other backend."""
     main = backends[0]
     methods = {
-        name: MethodSpec(name, fn, main, uses_gps, f"{note} ({main} database)")
-        for name, (fn, uses_gps, note) in _BASE.items()
+        name: MethodSpec(name, fn, main, uses_gps, f"{note} ({main} database)" if features else note)
+        for name, (fn, uses_gps, features, note) in _BASE.items()
     }
     for b in backends[1:]:
         name = f"SpotterGPS ({b})"

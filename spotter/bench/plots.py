@@ -14,6 +14,8 @@ from spotter.eval.trajectory import read_trajectory
 from spotter.localize.sequence import read_ground_truth
 from spotter.mapdata import MapData
 
+POINT_METHODS = {"AnyLocGPS", "AnyLoc"}  # per-frame retrieval, no track: drawn as points, not joined
+
 
 def _pyplot():
     import matplotlib
@@ -34,7 +36,8 @@ def plot_sequence(path: Path, runs: dict[str, Path], gt_csv: Path, footprints: l
         rows = read_trajectory(csv)
         fe = frame_errors(rows, truth)
         gt_xy = fe.gt_xy
-        ax.plot(fe.est_xy[:, 0], fe.est_xy[:, 1], ".-", markersize=3, linewidth=0.8, label=name, color=f"C{k}")
+        style = "." if name in POINT_METHODS else ".-"
+        ax.plot(fe.est_xy[:, 0], fe.est_xy[:, 1], style, markersize=3, linewidth=0.8, label=name, color=f"C{k}")
     if gt_xy is None:
         plt.close(fig)
         return

@@ -49,7 +49,7 @@ def markdown(state: BenchState, data: dict[str, Any], plots: list[Path]) -> str:
         f"Wall time of this run: {state.wall_seconds:.0f} s ({state.reused['done']} runs computed, "
         f"{state.reused['reused']} reused). All data is simulated (`spotter.sim`); APE is the horizontal position "
         "error against ground truth, R@k the fraction of all frames within k m, FPS the localizer's own per-frame "
-        "time (image decode excluded).",
+        "time (image decode excluded); – where a method does no per-frame computation (GPS only, odometry).",
         "",
         "## Table III — overall accuracy and speed",
         "",
