@@ -30,6 +30,13 @@ def _is_current(cat: Catalog, rec: TileRecord | None, config_hash: str, codebook
     return path.is_file() and path.stat().st_size == rec.bytes and sha256_file(path) == rec.sha256
 
 
+def release(future: Any) -> None:
+    """Drop the Dask future once its result is in: a worker lost later would otherwise recompute the tile."""
+    wrapped = getattr(future, "wrapped_future", None)
+    if hasattr(wrapped, "release"):
+        wrapped.release()
+
+
 def staged_from_summary(summary: dict[str, Any]) -> StagedTile:
     """Rebuild the publishable StagedTile from a build task's small summary."""
     record = TileRecord(geometry=tile_polygon_wkb(summary["tile_id"]), **summary["record"])
@@ -89,10 +96,12 @@ def build_region(
         try:
             summary = future.result()
         except Exception as exc:  # a tile that failed all its retries; the others carry on
+            release(future)
             failed[tile_of[future.task_run_id]] = f"{type(exc).__name__}: {exc}"
             progress.tiles_failed += 1
             report(progress)
             continue
+        release(future)
         version = cat.publish([staged_from_summary(summary)])
         built.append({"tile_id": summary["tile_id"], "version": version, "viewpoints": summary["viewpoints"],
                       "failures": summary["failures"], "seconds": summary["seconds"],

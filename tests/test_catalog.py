@@ -223,3 +223,18 @@ def test_catalog_cli_list_show_json(tmp_path, run_cli):
     assert res.code == 2 and res.err.strip().endswith(
         f"catalog folder not found (no catalog.json): {tmp_path / 'missing'}"
     )
+
+
+def test_clean_staging_removes_only_old_leftovers(tmp_path):
+    import os
+    import time
+
+    cat = Catalog.create(tmp_path / "cat")
+    old = [cat.staging_path(TIDS[0], "a"), cat.staging_dir / f".{TIDS[0]}.zarr.zip.x1.tmp"]
+    fresh = cat.staging_path(TIDS[1], "b")
+    for p in (*old, fresh):
+        p.write_bytes(b"x")
+    for p in old:
+        os.utime(p, (time.time() - 7200, time.time() - 7200))
+    assert cat.clean_staging(older_than_s=3600) == 2
+    assert [p.name for p in cat.staging_dir.iterdir()] == [fresh.name]
