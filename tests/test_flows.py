@@ -329,3 +329,30 @@ def test_refresh_cli_on_a_current_catalog_builds_nothing(built, tmp_path, run_cl
     (tmp_path / "bad.yaml").write_text("tiles: [1, 2")
     res = run_cli("refresh", "--catalog", root, "--config", tmp_path / "bad.yaml")
     assert res.code == 2 and "is not valid YAML" in res.err and "Prefect UI" not in res.err
+
+
+@pytest.mark.slow
+def test_worker_killed_mid_build_loses_no_tile_and_redoes_none(tmp_path):
+    import signal
+
+    import psutil
+
+    from flows.run import run_build
+
+    killed = []
+
+    def kill_a_worker(progress) -> None:
+        if progress.tiles_done == 2 and not killed:
+            workers = [p for p in psutil.Process().children(recursive=True) if "spawn_main" in " ".join(p.cmdline())]
+            os.kill(workers[0].pid, signal.SIGKILL)
+            killed.append(workers[0].pid)
+
+    root = tmp_path / "cat"
+    summary = run_build(RegionSpec.make("eixample", None, None, "sim"), root, small_config(), workers=2,
+                        on_progress=kill_a_worker)  # fmt: skip
+    cat = Catalog.open(root)
+    assert killed and summary["failed"] == {} and len(summary["built"]) == summary["tiles_planned"]
+    assert cat.version == len(cat.records())  # each tile published exactly once: nothing was redone
+    assert cat.verify() == []
+    # at most the attempt that died between writing its file and returning is left in staging
+    assert len(list(cat.staging_dir.glob("*.zarr.zip"))) <= 1
