@@ -20,7 +20,7 @@ def settings_key(settings: Any) -> str:
 
 def stamp_path(output: Path) -> Path:
     """Where the stamp of an output lives: DIR/bench.json for a folder, FILE.bench.json beside a file."""
-    return output / "bench.json" if output.suffix == "" else output.with_name(output.name + ".bench.json")
+    return output / "bench.json" if output.is_dir() else output.with_name(output.name + ".bench.json")
 
 
 def read_stamp(output: Path, key: str) -> dict[str, Any] | None:
