@@ -30,6 +30,7 @@ class Scores:
     frames_with_estimate: int
 
     def to_dict(self) -> dict:
+        """The JSON `spotter evaluate --json` prints."""
         return asdict(self)
 
 

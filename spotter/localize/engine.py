@@ -70,6 +70,7 @@ class FrameResult:
 
     @property
     def ms_total(self) -> float:
+        """Milliseconds the engine spent on this frame (all stages)."""
         return float(sum(self.ms.values()))
 
 

@@ -45,6 +45,7 @@ class KalmanFilter2D:
         return x, P
 
     def commit(self, x: np.ndarray, P: np.ndarray) -> None:
+        """Accept a posterior from `updated`."""
         self.x, self.P = x, P
 
     @property

@@ -25,6 +25,7 @@ class SearchRadius:
         return self.cfg.radius_gps_m * self.scale + gps_sigma_m
 
     def record(self, success: bool) -> None:
+        """Adapt λ after a frame: shrink on success, widen on failure, within [λ_min, λ_max]."""
         if success:
             self.scale = max(self.cfg.lambda_min, self.scale * self.cfg.lambda_success)
         else:

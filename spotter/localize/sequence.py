@@ -52,6 +52,7 @@ class Sequence:
 
     @property
     def has_gps(self) -> bool:
+        """Whether any frame carries a GPS fix."""
         return any(f.gps is not None for f in self.frames)
 
 

@@ -53,10 +53,12 @@ class ViewIndex:
 
     @property
     def xy(self) -> np.ndarray:
+        """[V,2] easting, northing."""
         return np.stack([self.easting, self.northing], axis=1)
 
     @classmethod
     def stack(cls, tiles: list[TileData]) -> ViewIndex:
+        """Concatenate the tiles' viewpoint arrays."""
         if not tiles:
             e = np.zeros(0)
             z = np.zeros(0, int)
@@ -100,6 +102,7 @@ class TileStore:
 
     @classmethod
     def open(cls, path: str | Path, cache_size: int = 9) -> TileStore:
+        """A store over the catalog folder or bundle at `path`."""
         return cls(open_source(path), cache_size)
 
     def header(self) -> dict[str, Any]:
@@ -107,6 +110,7 @@ class TileStore:
         return self.source.tile_header(sorted(self.keys)[0])
 
     def codebook_bytes(self) -> bytes:
+        """The global-descriptor codebook the tiles record (codebook_id), as stored."""
         head = self.header()
         cid = head.get("codebook_id")
         if not cid:
@@ -149,6 +153,7 @@ class TileStore:
 
     @property
     def cached_ids(self) -> list[str]:
+        """Ids of the tiles held in memory, least recently used first."""
         return list(self._tiles)
 
     def index(self, tile_ids: list[str]) -> ViewIndex:
@@ -160,6 +165,7 @@ class TileStore:
         return self._index[1]
 
     def index_around(self, easting: float, northing: float, radius_m: float) -> ViewIndex:
+        """Stacked viewpoints of the tiles that the disc touches (loading them if needed)."""
         return self.index(self.tile_ids_around(easting, northing, radius_m))
 
     def features(self, tile: TileData, v: int) -> Features:
