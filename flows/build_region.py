@@ -12,6 +12,7 @@ from typing import Any
 
 from prefect import flow, get_run_logger
 from prefect.futures import as_completed
+from prefect_dask import DaskTaskRunner
 
 from catalog.folder import Catalog, StagedTile, sha256_file, utc_now
 from catalog.geometry import tile_polygon_wkb
@@ -123,10 +124,8 @@ def build_region(
     }
 
 
-def task_runner(dask_address: str | None, workers: int):
+def task_runner(dask_address: str | None, workers: int) -> DaskTaskRunner:
     """A DaskTaskRunner on an existing scheduler, or on a temporary local cluster of `workers` processes."""
-    from prefect_dask import DaskTaskRunner
-
     if dask_address:
         return DaskTaskRunner(address=dask_address)
     return DaskTaskRunner(cluster_kwargs={"n_workers": workers, "threads_per_worker": 1, "processes": True})

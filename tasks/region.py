@@ -11,13 +11,17 @@ import json
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from spotter.config import SpotterConfig
 from spotter.errors import InputError
 from spotter.geo import parse_bbox
 from spotter.imagery.base import Viewpoint
 from spotter.mapdata import MapData
+
+if TYPE_CHECKING:
+    from spotter.imagery.base import ImageryProvider
+    from spotter.sim.city import SimCity
 
 
 @dataclass(frozen=True)
@@ -80,7 +84,7 @@ def _city(spec_key: str):
     return load_region(spec.region)
 
 
-def load_city(spec: RegionSpec):
+def load_city(spec: RegionSpec) -> SimCity | None:
     """The simulated city of a `region` spec (None for an OSM-file spec); cached per process."""
     return _city(spec.key())
 
@@ -103,7 +107,7 @@ def load_map(spec: RegionSpec, cfg: SpotterConfig) -> MapData:
     return mapdata
 
 
-def make_region_provider(spec: RegionSpec, cfg: SpotterConfig, cache_dir: Path):
+def make_region_provider(spec: RegionSpec, cfg: SpotterConfig, cache_dir: Path) -> ImageryProvider:
     """The imagery provider for a region (sim renders the region's city; gsv reads its key from the env)."""
     from spotter.imagery import make_provider
 
