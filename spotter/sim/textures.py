@@ -104,7 +104,12 @@ def _window(img, rng, x0, y0, x1, y1, fac: FacadeParams, ppm: float, door: bool)
         yy, xx = np.ogrid[:hh, :ww]
         blob = ((xx - cx) ** 2 + (yy - cy) ** 2) < r * r
         pane[blob] = rng.uniform(30, 230, 3)
-    img[gy0:gy1, gx0:gx1] = pane
+    # windows near a texture's edge are cut off by it: paste only the part inside the image
+    h_img, w_img = img.shape[:2]
+    cy0, cx0 = max(gy0, 0), max(gx0, 0)
+    cy1, cx1 = min(gy1, h_img), min(gx1, w_img)
+    if cy1 > cy0 and cx1 > cx0:
+        img[cy0:cy1, cx0:cx1] = pane[cy0 - gy0 : cy1 - gy0, cx0 - gx0 : cx1 - gx0]
     if STYLES[fac.style].muntins:
         bar = max(1, int(0.04 * ppm))
         mx = (gx0 + gx1) // 2
