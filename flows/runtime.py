@@ -106,6 +106,10 @@ class DaskCluster:
     workers: int
 
 
+def _cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 @contextmanager
 def dask_cluster(workers: int, address: str | None, scratch: Path) -> Iterator[DaskCluster]:
     """Connect to `address`, or start a LocalCluster of `workers` single-threaded processes on 127.0.0.1."""
@@ -136,6 +140,8 @@ def dask_cluster(workers: int, address: str | None, scratch: Path) -> Iterator[D
         dashboard_address="127.0.0.1:0",
         local_directory=str(scratch),
         silence_logs=logging.WARNING,
+        # each worker's torch gets its share of the cores: N processes x all cores thrash on a small machine
+        env={"SPOTTER_TORCH_THREADS": os.environ.get("SPOTTER_TORCH_THREADS", str(max(1, _cores() // workers)))},
     )
     try:
         yield DaskCluster(cluster.scheduler_address, cluster.dashboard_link, workers)
