@@ -201,7 +201,7 @@ def ensure_sequences(
 def _queries(out: Path, db: Database, run: SequenceRun, cfg: SpotterConfig) -> Callable[[], QueryDescriptors]:
     """A loader of the native sequence's query descriptors against `db` (computed once, kept as .npz)."""
     path = out / "queries" / f"{db.city}-{db.backend}" / run.set_name / f"{run.seq_id}.npz"
-    key = settings_key([db.key, run.native_key, cfg.features.query_max_keypoints])
+    key = settings_key([db.key, db.catalog_version, run.native_key, cfg.features.query_max_keypoints])
     cache: list[QueryDescriptors] = []
 
     def load() -> QueryDescriptors:
@@ -224,7 +224,8 @@ def run_method(
 ) -> Path:  # fmt: skip
     """One method on one sequence variant: its trajectory CSV, reused when the stamp matches."""
     csv = state.out / "runs" / slug(method.name) / run.set_name / run.seq_id / f"{run.variant}.csv"
-    key = settings_key({"method": method.name, "db": db.key, "seq": run.key, "localizer": cfg.to_dict()})
+    db_state = [db.key, db.catalog_version]  # a resumed build (new tiles published) invalidates earlier runs
+    key = settings_key({"method": method.name, "db": db_state, "seq": run.key, "localizer": cfg.to_dict()})
     if read_stamp(csv, key) is not None:
         _count(state, True)
         return csv
