@@ -9,11 +9,13 @@ Dask nor the catalog package: the CLI passes the real Prefect flow on a local Da
 
 from __future__ import annotations
 
+import json
 import re
 import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +56,7 @@ class Database:
     reused: bool
     catalog_version: int
     stats: dict[str, int]
+    built_at: str  # when the build completed (runs against it are keyed on this); "" when not recorded
 
 
 @dataclass
@@ -141,21 +144,31 @@ def ensure_database(
     if stamp is not None and (path / "catalog.json").is_file() and ops.verify(path) == []:
         version = ops.version(path)
         log(f"database {city}-{backend}: reused (catalog version {version})")
-        return Database(city, backend, path, key, float(stamp["build_seconds"]), True, version, ops.stats(path))
-    if stamp_path(path).is_file():
-        shutil.rmtree(path)  # built with other settings: start over (no stamp = interrupted: the flow resumes it)
+        return Database(
+            city, backend, path, key, float(stamp["build_seconds"]), True, version, ops.stats(path),
+            str(stamp.get("built_at", "")),
+        )  # fmt: skip
+    # build seconds of earlier, partial attempts with these settings (a resumed build adds to them)
+    partial = path.with_name(path.name + ".partial.json")
+    earlier = json.loads(partial.read_text()) if partial.is_file() else {}
+    spent = float(earlier.get("build_seconds", 0.0)) if earlier.get("key") == key else 0.0
+    if stamp_path(path).is_file() or (path.exists() and not spent):
+        shutil.rmtree(path)  # built with other settings: start over (an interrupted build of these is resumed)
     log(f"database {city}-{backend}: building with the Prefect flow ({workers} Dask workers)")
     tic = time.perf_counter()
     summary = ops.build(city_dir, path, cfg, workers)
-    seconds = time.perf_counter() - tic
+    seconds = spent + time.perf_counter() - tic
+    built_at = datetime.now(UTC).isoformat()
     if summary.get("failed"):
         # the published tiles are used; no stamp, so the next run retries only the failed tiles
         notes.append(f"database {city}-{backend}: {len(summary['failed'])} tile(s) failed and were left out: "
                      f"{summary['failed']}")  # fmt: skip
         log(notes[-1])
+        partial.write_text(json.dumps({"key": key, "build_seconds": seconds}))
     else:
-        write_stamp(path, key, build_seconds=seconds, summary=summary)
-    return Database(city, backend, path, key, seconds, False, ops.version(path), ops.stats(path))
+        write_stamp(path, key, build_seconds=seconds, built_at=built_at, summary=summary)
+        partial.unlink(missing_ok=True)
+    return Database(city, backend, path, key, seconds, False, ops.version(path), ops.stats(path), built_at)
 
 
 def ensure_sequences(
@@ -201,7 +214,7 @@ def ensure_sequences(
 def _queries(out: Path, db: Database, run: SequenceRun, cfg: SpotterConfig) -> Callable[[], QueryDescriptors]:
     """A loader of the native sequence's query descriptors against `db` (computed once, kept as .npz)."""
     path = out / "queries" / f"{db.city}-{db.backend}" / run.set_name / f"{run.seq_id}.npz"
-    key = settings_key([db.key, db.catalog_version, run.native_key, cfg.features.query_max_keypoints])
+    key = settings_key([db.key, db.built_at, run.native_key, cfg.features.query_max_keypoints])
     cache: list[QueryDescriptors] = []
 
     def load() -> QueryDescriptors:
@@ -224,7 +237,7 @@ def run_method(
 ) -> Path:  # fmt: skip
     """One method on one sequence variant: its trajectory CSV, reused when the stamp matches."""
     csv = state.out / "runs" / slug(method.name) / run.set_name / run.seq_id / f"{run.variant}.csv"
-    db_state = [db.key, db.catalog_version]  # a resumed build (new tiles published) invalidates earlier runs
+    db_state = [db.key, db.built_at]  # a rebuilt or resumed database invalidates the runs against the old one
     key = settings_key({"method": method.name, "db": db_state, "seq": run.key, "localizer": cfg.to_dict()})
     if read_stamp(csv, key) is not None:
         _count(state, True)
