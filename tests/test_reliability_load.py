@@ -30,7 +30,12 @@ EPSG, SIZE, GRID = 32631, 100, 8
 I0, J0 = 4300, 45900
 N_FRAMES = 10_000
 VIEWS, KPS, DIM = 6, 48, 128
-CFG = SpotterConfig().override({"features": {"backend": "sift"}, "localizer": {"tile_cache_size": 6}})
+CFG = SpotterConfig().override(
+    {
+        "features": {"backend": "sift", "query_max_keypoints": 128},
+        "localizer": {"tile_cache_size": 6, "top_k": 3, "batch_size": 1},
+    }
+)
 
 
 def _tile(i: int, j: int, codebook: VladCodebook, rng: np.random.Generator) -> TileData:
