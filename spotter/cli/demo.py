@@ -62,7 +62,7 @@ def demo(
     gt = seq / "gt.csv"
     start = _first_position(gt)
     _run(
-        "pack a signed device bundle",
+        "pack a device bundle",
         ["bundle", "--catalog", str(cat), "--around", start, "--radius", "400", "--out", str(w / "area.bundle")],
     )
     scores = {}
