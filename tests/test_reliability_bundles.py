@@ -206,3 +206,25 @@ def test_fuzzed_sequence_only_raises_input_error(tmp_path_factory, header, rows,
         except InputError:
             return
     assert seq.frames and all(b.t > a.t for a, b in zip(seq.frames, seq.frames[1:], strict=False))
+
+
+def test_localize_with_public_key_loads_only_bundles_signed_by_it(world, tmp_path, run_cli):
+    seq = _sequence(tmp_path / "seq")
+    out = tmp_path / "out.csv"
+    unsigned = tmp_path / "unsigned.bundle"
+    with zipfile.ZipFile(world["bundle"]) as zin, zipfile.ZipFile(unsigned, "w") as zout:
+        for n in zin.namelist():
+            if n != "manifest.sig":
+                zout.writestr(n, zin.read(n))
+    generate_keypair(tmp_path / "other.pem", tmp_path / "other.pub")
+    base = ("localize", "--sequence", seq, "--mode", "free", "--out", out, "--public-key")
+    res = run_cli(*base, world["pub"], "--db", unsigned)
+    assert res.code == 2 and "unsigned.bundle: not signed (no manifest.sig)" in res.err, res.err
+    res = run_cli(*base, tmp_path / "other.pub", "--db", world["bundle"])
+    assert res.code == 2 and "signature" in res.err and res.err.count("\n") == 1, res.err
+    res = run_cli(*base, tmp_path / "missing.pub", "--db", world["bundle"])
+    assert res.code == 2 and "public key file not found" in res.err, res.err
+    assert not out.exists()
+    # the right key verifies: loading goes on past the bundle checks to this fixture's stand-in codebook
+    res = run_cli(*base, world["pub"], "--db", world["bundle"])
+    assert "unsupported VLAD codebook format" in res.err and "signature" not in res.err, res.err

@@ -18,6 +18,9 @@ def localize(
     out: Path = typer.Option(..., help="Trajectory CSV to write (GeoJSON and TUM files beside it)."),
     start: str = typer.Option(None, help="LAT,LON of the first frame (GPS-free cold start)."),
     config: Path = typer.Option(None, help="YAML configuration file."),
+    public_key: Path = typer.Option(
+        None, help="ed25519 public key (PEM): the bundle must be signed by it, else nothing is loaded."
+    ),
 ) -> None:
     """Localize every frame of a sequence against a database."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -54,7 +57,7 @@ def localize(
             fps = done[0] / max(time.perf_counter() - t0, 1e-9)
             progress.update(task, advance=1, fps=fps, status=res.status)
 
-        results, epsg = localize_sequence(db, sequence, mode, cfg, start_ll, on_frame)
+        results, epsg = localize_sequence(db, sequence, mode, cfg, start_ll, on_frame, public_key)
     paths = write_all(out, results, epsg)
     ok = sum(r.status == "localized" for r in results)
     wall = time.perf_counter() - t0

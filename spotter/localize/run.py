@@ -95,13 +95,14 @@ def localize_sequence(
     cfg: SpotterConfig | None = None,
     start: tuple[float, float] | None = None,
     on_frame: Callable[[FrameResult], None] | None = None,
+    public_key: str | Path | None = None,
 ) -> tuple[list[FrameResult], int]:
     """Run the localizer over every frame; returns the per-frame records and the database's EPSG."""
     cfg = cfg or SpotterConfig()
     seq = read_sequence(sequence)
     if mode == "gps" and not seq.has_gps:
         raise InputError(f"{Path(sequence) / 'frames.csv'}: mode gps needs gps_lat/gps_lon/gps_sigma, none given")
-    store = TileStore.open(db, cfg.localizer.tile_cache_size)
+    store = TileStore.open(db, cfg.localizer.tile_cache_size, public_key)
     loc = build_localizer(store, seq, mode, cfg, start)
     results = []
     for fin in frame_inputs(seq, store.epsg, loc.K):

@@ -21,8 +21,11 @@ from spotter.tiles.source import TileSource
 from spotter.vision.features.base import Features
 
 
-def open_source(path: str | Path) -> TileSource:
-    """A catalog folder (directory) or a bundle (file), chosen by what the path is."""
+def open_source(path: str | Path, public_key: str | Path | None = None) -> TileSource:
+    """A catalog folder (directory) or a bundle (file), chosen by what the path is.
+
+    With `public_key` (an ed25519 PEM file) a bundle must carry a valid signature by that key.
+    """
     path = Path(path)
     if path.is_dir():
         from spotter.tiles.catalogdir import CatalogDirSource
@@ -31,7 +34,9 @@ def open_source(path: str | Path) -> TileSource:
     if path.is_file():
         from spotter.tiles.bundle import BundleSource
 
-        return BundleSource(path)
+        return BundleSource(path, public_key=public_key, require_signature=public_key is not None)
+    if public_key is not None:
+        raise InputError(f"--public-key verifies bundles; {path} is not a bundle file")
     raise InputError(f"database not found: {path} (expected a catalog folder or a bundle file)")
 
 
@@ -101,9 +106,9 @@ class TileStore:
         self.loads = 0
 
     @classmethod
-    def open(cls, path: str | Path, cache_size: int = 9) -> TileStore:
-        """A store over the catalog folder or bundle at `path`."""
-        return cls(open_source(path), cache_size)
+    def open(cls, path: str | Path, cache_size: int = 9, public_key: str | Path | None = None) -> TileStore:
+        """A store over the catalog folder or bundle at `path` (a bundle signed by `public_key` when given)."""
+        return cls(open_source(path, public_key), cache_size)
 
     def header(self) -> dict[str, Any]:
         """Attributes of one tile (all tiles of a database share backends and codebook)."""

@@ -45,6 +45,8 @@ def load_public_key(key: str | Path | bytes | Ed25519PublicKey) -> Ed25519Public
     """An ed25519 public key from a PEM file path, PEM bytes, or a key object."""
     if isinstance(key, Ed25519PublicKey):
         return key
+    if not isinstance(key, bytes) and not Path(key).is_file():
+        raise InputError(f"public key file not found: {key}")
     pem = key if isinstance(key, bytes) else Path(key).read_bytes()
     try:
         loaded = load_pem_public_key(pem)
