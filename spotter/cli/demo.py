@@ -61,12 +61,19 @@ def demo(
     seq = sorted(p for p in seqs.iterdir() if p.is_dir())[0]
     gt = seq / "gt.csv"
     start = _first_position(gt)
+    from catalog.signing import generate_keypair
+
+    key, pub = w / "demo-signing.pem", w / "demo-signing.pub"
+    if not key.is_file():
+        generate_keypair(key, pub)
     _run(
-        "pack a device bundle",
-        ["bundle", "--catalog", str(cat), "--around", start, "--radius", "400", "--out", str(w / "area.bundle")],
-    )
+        "pack a signed device bundle",
+        ["bundle", "--catalog", str(cat), "--around", start, "--radius", "400", "--sign", str(key),
+         "--out", str(w / "area.bundle")],
+    )  # fmt: skip
     scores = {}
-    for mode, db, extra in (("gps", cat, []), ("free", w / "area.bundle", ["--start", start])):
+    device = ["--start", start, "--public-key", str(pub)]
+    for mode, db, extra in (("gps", cat, []), ("free", w / "area.bundle", device)):
         pred = res / f"{mode}.csv"
         _run(f"localize ({mode})", ["localize", "--db", str(db), "--sequence", str(seq), "--mode", mode,
                                     "--out", str(pred), *extra])  # fmt: skip
