@@ -6,10 +6,10 @@ import importlib.metadata
 import os
 import sys
 
-import cv2
 import numpy as np
 import pytest
 import torch
+from synthetic import textured
 
 from spotter.config import FeatureConfig
 from spotter.errors import InputError, NotBuiltError
@@ -20,21 +20,6 @@ from spotter.vision.features.sift import root_sift
 from spotter.vision.features.superpoint import superpoint_net
 
 H, W = 240, 320
-
-
-def textured(seed: int = 0) -> np.ndarray:
-    """A 320x240 image of random rectangles, discs and lines on a multi-scale noise background."""
-    rng = np.random.default_rng(seed)
-    img = np.zeros((H, W, 3), np.float32)
-    for cell, weight in ((16, 0.5), (4, 0.35), (1, 0.15)):
-        layer = rng.random((H // cell + 1, W // cell + 1, 3)).astype(np.float32)
-        img += weight * cv2.resize(layer, (W, H), interpolation=cv2.INTER_LINEAR)
-    img = (img * 255).clip(0, 255).astype(np.uint8)
-    for _ in range(60):
-        x, y = int(rng.integers(0, W)), int(rng.integers(0, H))
-        colour = tuple(int(v) for v in rng.integers(0, 256, 3))
-        cv2.rectangle(img, (x, y), (x + int(rng.integers(6, 40)), y + int(rng.integers(6, 40))), colour, -1)
-    return img
 
 
 def quarter_mask() -> np.ndarray:

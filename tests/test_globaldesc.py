@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from synthetic import textured
 
 from spotter.errors import InputError
 from spotter.vision.features import get_extractor
@@ -19,24 +20,6 @@ H, W = 240, 320
 def unit_rows(n: int, d: int, seed: int) -> np.ndarray:
     x = np.random.default_rng(seed).normal(size=(n, d)).astype(np.float32)
     return x / np.linalg.norm(x, axis=1, keepdims=True)
-
-
-def textured(seed: int) -> np.ndarray:
-    """A distinct 320x240 random scene per seed: noise background with rectangles and discs."""
-    rng = np.random.default_rng(seed)
-    img = np.zeros((H, W, 3), np.float32)
-    for cell, weight in ((16, 0.5), (4, 0.35), (1, 0.15)):
-        layer = rng.random((H // cell + 1, W // cell + 1, 3)).astype(np.float32)
-        img += weight * cv2.resize(layer, (W, H), interpolation=cv2.INTER_LINEAR)
-    img = (img * 255).clip(0, 255).astype(np.uint8)
-    for _ in range(50):
-        x, y = int(rng.integers(0, W)), int(rng.integers(0, H))
-        colour = tuple(int(v) for v in rng.integers(0, 256, 3))
-        if rng.random() < 0.5:
-            cv2.rectangle(img, (x, y), (x + int(rng.integers(6, 40)), y + int(rng.integers(6, 40))), colour, -1)
-        else:
-            cv2.circle(img, (x, y), int(rng.integers(3, 20)), colour, -1)
-    return img
 
 
 def test_vlad_two_cluster_toy_example_by_hand():
