@@ -139,6 +139,7 @@ class LocalizerConfig:
     # GPS mode: centre the search on the GPS fix fused with the Kalman prediction (product of the two
     # Gaussians) instead of the raw fix, so a noisy fix does not push the window off a well-tracked position
     fuse_gps_prior: bool = True
+    track_prediction: bool = True
 
 
 @dataclass(frozen=True)

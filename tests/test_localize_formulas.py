@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -204,3 +205,26 @@ def test_unique_correspondences_keeps_most_confident():
     qi, X = unique_correspondences(q, xyz, conf)
     assert qi.tolist() == [1, 2, 3]
     assert X[2].tolist() == [6.0, 7.0, 8.0]
+
+
+def test_prediction_falls_back_to_the_pnp_track_when_the_gps_heading_is_untrusted():
+    from types import SimpleNamespace
+
+    from spotter.localize.engine import Localizer
+    from spotter.localize.priors import GpsHeading, GpsMotion
+
+    cfg = LocalizerConfig()
+    track = GpsHeading(cfg)
+    for k in range(26):  # 5 s walking due east at 1.4 m/s, positions with sigma_r = 2 m
+        track.add(0.2 * k, 1.4 * 0.2 * k, 0.0, 2.0)
+    eng = SimpleNamespace(mode="gps", cfg=cfg, track_est=track)
+    untrusted = GpsMotion(None, None)
+    m = Localizer._prediction_motion(eng, 5.2, untrusted)
+    assert m.heading_deg == pytest.approx(90.0, abs=1e-6) and m.speed_mps == pytest.approx(1.4, rel=1e-6)
+    gps = GpsMotion(10.0, 1.0)
+    assert Localizer._prediction_motion(eng, 5.2, gps) is gps  # a trusted GPS heading wins
+    assert Localizer._prediction_motion(eng, 5.0 + cfg.heading_window_s + 0.1, untrusted) is untrusted  # stale
+    off = SimpleNamespace(mode="gps", cfg=dataclasses.replace(cfg, track_prediction=False), track_est=track)
+    assert Localizer._prediction_motion(off, 5.2, untrusted) is untrusted
+    free = SimpleNamespace(mode="free", cfg=cfg, track_est=track)
+    assert Localizer._prediction_motion(free, 5.2, untrusted) is untrusted

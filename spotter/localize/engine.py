@@ -102,6 +102,7 @@ class Localizer:
         self.K, self.cfg, self.mode, self.max_keypoints = intrinsics, cfg, mode, max_keypoints
         self.radius = SearchRadius(cfg)
         self.motion_est = GpsHeading(cfg)
+        self.track_est = GpsHeading(cfg)  # the same estimator over accepted PnP positions
         self.aligner = OdometryAligner(cfg)
         self.kf: KalmanFilter2D | None = None
         self.t_prev: float | None = None
@@ -136,7 +137,7 @@ class Localizer:
             self.aligner.step(*fin.odo)
         prev = None if self.kf is None else self.kf.x.copy()
         if self.kf is not None:
-            self._predict(fin, motion, dt, dt_succ)
+            self._predict(fin, self._prediction_motion(fin.t, motion), dt, dt_succ)
         ms["filter"] += _ms(tic)
 
         tic = time.perf_counter()
@@ -171,6 +172,7 @@ class Localizer:
             self.kf.commit(*self.kf.updated(z, sigma_r))
         if fin.odo is not None:
             self.aligner.add_fix(z)
+        self.track_est.add(fin.t, float(z[0]), float(z[1]), sigma_r)
         self.t_success = fin.t
         self.heading = pnp.heading_deg
         self.radius.record(True)
@@ -200,6 +202,20 @@ class Localizer:
             self.kf.predict(cfg.sigma_q_odo_m, disp)
         else:
             self.kf.predict(fallback_process_sigma(cfg, dt_succ, dt))
+
+    def _prediction_motion(self, t: float, gps_motion: GpsMotion) -> GpsMotion:
+        """GPS motion when its heading is trusted; else, if enabled, the motion of the recent accepted PnP track.
+
+        Not in the paper: with noisy GPS (σ = 30 m) the GPS heading is never trusted and the random walk makes the
+        filter trail a walking user by about a metre and drift further in every gap; the filter's own track
+        (trusted by the same 2 m / standard-error rule, and only while fresh) gives the direction instead.
+        """
+        if self.mode != "gps" or gps_motion.heading_deg is not None or not self.cfg.track_prediction:
+            return gps_motion
+        fixes = self.track_est.fixes
+        if not fixes or t - fixes[-1][0] > self.cfg.heading_window_s:
+            return gps_motion
+        return self.track_est.estimate()
 
     def _aged_fix(self, t: float) -> tuple[float, float, float] | None:
         """Before the filter exists, the latest GPS fix stands in for a missing one, its sigma grown by v_max·age."""
