@@ -50,7 +50,7 @@ class FeatureConfig:
     db_max_keypoints: int = 2048
     query_max_keypoints: int = 1024
     mnn_min_cosine: float = 0.82
-    descriptor_dtype: str = "float16"
+    descriptor_dtype: str = "int8"
     weights_path: str = ""  # user-supplied weights (superpoint; overrides the wheel's for aliked/disk)
 
 
