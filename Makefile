@@ -20,8 +20,8 @@ demo: $(STAMP)
 	$(BIN)/spotter demo --workdir demo-out
 
 # The default (and CI's) run: every test not marked slow. The slow ones (real multi-process Prefect/Dask
-# builds, fault injection, the 10 000-frame load test, end-to-end accuracy, the bench smoke suite) together
-# take well over 30 minutes on 2 cores, so they run with `make test-all`.
+# builds, fault injection, the 10 000-frame load test, end-to-end accuracy, the bench smoke suite) add about
+# 16 minutes on 2 cores and start real servers and worker processes, so they run with `make test-all`.
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not slow"
 
