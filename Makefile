@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-all lint setup clean
+.PHONY: demo test test-fast lint setup clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -19,14 +19,14 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/spotter demo --workdir demo-out
 
-# The default (and CI's) run: every test not marked slow. The slow ones (real multi-process Prefect/Dask
-# builds, fault injection, the 10 000-frame load test, end-to-end accuracy, the bench smoke suite) add about
-# 16 minutes on 2 cores and start real servers and worker processes, so they run with `make test-all`.
+# The default (and CI's) run: the whole suite, slow tests included (real multi-process Prefect/Dask builds,
+# fault injection, the 10 000-frame load test, end-to-end accuracy, the bench smoke suite): ~10 minutes on
+# 2 cores. `make test-fast` skips the tests marked slow (~1.5 minutes).
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not slow"
-
-test-all: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow"
 
 lint: $(STAMP)
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .

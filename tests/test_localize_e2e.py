@@ -111,8 +111,8 @@ def test_gps_mode_sigma0_recall_at_5m(gps0):
 
 @pytest.mark.xfail(
     strict=True,
-    reason="open in issue 7: at sigma = 30 m a wrong PnP passes the 52 m gate and the filter trails it "
-    "(mean APE rises 200-330 %, target <= 30 %)",
+    reason="open in issue 7: at sigma = 30 m neither a GPS heading nor a PnP track exists while acquiring, "
+    "so the filter trails the walker (mean APE +84 % on the demo database, target <= +30 %)",
 )
 def test_gps_mode_sigma30_mean_ape_rises_at_most_30_percent(run_cli, chain, gps0):
     s30 = _localize_and_score(run_cli, chain, "gps30", chain["seqs"][30], "--mode", "gps")
