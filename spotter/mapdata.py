@@ -109,25 +109,20 @@ class MapData:
             geom = _to_wgs84(bld.footprint, proj)
             props = {"id": bld.id, "height": bld.height, "style": bld.style, "height_source": bld.height_source}
             feats.append({"type": "Feature", "geometry": mapping(geom), "properties": props})
-        _write_json(folder / "buildings.geojson", {"type": "FeatureCollection", "features": feats})
+        write_json(folder / "buildings.geojson", {"type": "FeatureCollection", "features": feats})
         edges = []
         for u, v, d in self.roads.edges(data=True):
             geom = d.get("geometry") or LineString([_xy(self.roads, u), _xy(self.roads, v)])
             props = {"u": str(u), "v": str(v), "highway": d.get("highway", "")}
             edges.append({"type": "Feature", "geometry": mapping(_to_wgs84(geom, proj)), "properties": props})
-        _write_json(folder / "roads.geojson", {"type": "FeatureCollection", "features": edges})
+        write_json(folder / "roads.geojson", {"type": "FeatureCollection", "features": edges})
         header = {"format": MAP_FORMAT, "epsg": self.epsg, "source": asdict(self.source), "skipped": self.skipped}
-        _write_json(folder / "map.json", header)
+        write_json(folder / "map.json", header)
 
     @classmethod
     def load(cls, folder: str | Path) -> MapData:
         folder = Path(folder)
-        head_path = folder / "map.json"
-        if not head_path.is_file():
-            raise InputError(f"{folder} is not a map folder (no map.json)")
-        head = json.loads(head_path.read_text())
-        if head.get("format") != MAP_FORMAT:
-            raise InputError(f"{head_path}: unknown map format {head.get('format')!r}")
+        head = read_header(folder, "map.json", "map", MAP_FORMAT)
         proj = Projector(int(head["epsg"]))
         buildings = []
         for f in json.loads((folder / "buildings.geojson").read_text())["features"]:
@@ -173,7 +168,19 @@ def _from_wgs84(geom, proj: Projector):
     return shapely.transform(geom, f)
 
 
-def _write_json(path: Path, obj) -> None:
+def read_header(folder: Path, name: str, kind: str, version: int) -> dict:
+    """The JSON header `name` of a saved folder, refused unless its `format` is `version`."""
+    path = folder / name
+    if not path.is_file():
+        raise InputError(f"{folder} is not a {kind} folder (no {name})")
+    head = json.loads(path.read_text())
+    if head.get("format") != version:
+        raise InputError(f"{path}: unknown {kind} format {head.get('format')!r}")
+    return head
+
+
+def write_json(path: Path, obj) -> None:
+    """Write JSON atomically (temp file + rename), so a reader never sees half a file."""
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(obj))
     tmp.replace(path)

@@ -5,7 +5,6 @@ Building is deterministic from (layout, seed), so built-in regions are rebuilt r
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -13,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from spotter.errors import InputError
-from spotter.mapdata import Building, MapData
+from spotter.mapdata import Building, MapData, read_header, write_json
 from spotter.sim import layouts
 from spotter.sim.styles import FacadeParams, assign_facades
 
@@ -72,25 +71,18 @@ class SimCity:
             "bbox": list(self.bbox) if self.bbox else None,
             "facades": [asdict(f) for f in self.facades],
         }
-        tmp = folder / "city.json.tmp"
-        tmp.write_text(json.dumps(head))
-        tmp.replace(folder / "city.json")
+        write_json(folder / "city.json", head)
         return [folder / n for n in ("map.json", "buildings.geojson", "roads.geojson", "city.json")]
 
     @classmethod
     def load(cls, folder: str | Path) -> SimCity:
         """Read a folder written by `save` (`spotter sim city --out`)."""
         folder = Path(folder)
-        path = folder / "city.json"
-        if not path.is_file():
-            raise InputError(f"{folder} is not a sim city folder (no city.json)")
-        head = json.loads(path.read_text())
-        if head.get("format") != CITY_FORMAT:
-            raise InputError(f"{path}: unknown sim city format {head.get('format')!r}")
+        head = read_header(folder, "city.json", "sim city", CITY_FORMAT)
         mapdata = MapData.load(folder)
         facades = [FacadeParams(**f) for f in head["facades"]]
         if len(facades) != len(mapdata.buildings):
-            raise InputError(f"{path}: {len(facades)} facades for {len(mapdata.buildings)} buildings")
+            raise InputError(f"{folder / "city.json"}: {len(facades)} facades for {len(mapdata.buildings)} buildings")
         bbox = tuple(head["bbox"]) if head.get("bbox") else None
         return cls(mapdata, head["layout"], int(head["seed"]), facades, bbox)
 
