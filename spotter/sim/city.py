@@ -82,7 +82,7 @@ class SimCity:
         mapdata = MapData.load(folder)
         facades = [FacadeParams(**f) for f in head["facades"]]
         if len(facades) != len(mapdata.buildings):
-            raise InputError(f"{folder / "city.json"}: {len(facades)} facades for {len(mapdata.buildings)} buildings")
+            raise InputError(f"{folder / 'city.json'}: {len(facades)} facades for {len(mapdata.buildings)} buildings")
         bbox = tuple(head["bbox"]) if head.get("bbox") else None
         return cls(mapdata, head["layout"], int(head["seed"]), facades, bbox)
 
