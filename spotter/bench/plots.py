@@ -75,6 +75,11 @@ def plot_ape_vs_sigma(path: Path, ablation: dict[str, dict[str, dict[str, Any]]]
             ax.plot(xs, ys, "o-", label=name)
     ax.set_xlabel("GPS noise σ (m)")
     ax.set_ylabel("mean APE (m)")
+    _finish(plt, fig, ax, path)
+
+
+def _finish(plt, fig, ax, path: Path) -> None:
+    """Grid, legend, layout, save and close: the common ending of the line plots."""
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -97,11 +102,7 @@ def plot_ape_cdf(path: Path, apes: dict[str, np.ndarray], frames: dict[str, int]
     ax.set_ylim(0, 1)
     ax.set_xlabel("APE (m)")
     ax.set_ylabel("fraction of frames")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    _finish(plt, fig, ax, path)
 
 
 def write_plots(state: BenchState, data: dict[str, Any]) -> list[Path]:
