@@ -104,6 +104,10 @@ class LocalizerConfig:
     lambda_failure: float = 1.30
     heading_window_s: float = 6.0
     heading_min_disp_m: float = 2.0
+    # ... and the displacement must exceed this many standard errors under the fixes' sigma (not in the paper:
+    # for 2D Gaussian noise P(|d| > kσ) = exp(-k²/2), so 2 passes σ = 30 m jitter as motion on 13.5 % of
+    # windows, 3 on 1.1 %)
+    heading_trust_se: float = 3.0
     heading_max_dev_deg: float = 120.0
     top_k: int = 10
     batch_size: int = 3
@@ -113,7 +117,8 @@ class LocalizerConfig:
     neighbour_radius_m: float = 40.0
     pnp_reproj_px: float = 4.0
     pnp_iterations: int = 1000
-    min_pnp_inliers: int = 12
+    # not a paper number: on the simulator PnP from fewer than 20 inliers was off by a median 11-24 m (>= 25: 0.3 m)
+    min_pnp_inliers: int = 20
     sigma_p0_m: float = 20.0
     v_max_mps: float = 2.5
     sigma_q_odo_m: float = 0.5
@@ -140,6 +145,15 @@ class LocalizerConfig:
     # Gaussians) instead of the raw fix, so a noisy fix does not push the window off a well-tracked position
     fuse_gps_prior: bool = True
     track_prediction: bool = True
+    # GPS mode: drop the filter and re-acquire when the mean of the GPS fixes' offsets from it over the window
+    # exceeds 3·σ_GPS/√n + margin (a lock on a look-alike facade far from where the GPS keeps saying it is)
+    gps_check_window_s: float = 10.0
+    gps_check_min_fixes: int = 3
+    gps_check_margin_m: float = 15.0
+    # acquisition (no filter yet): a first PnP position starts the filter only once a second one, within
+    # `confirm_window_s`, lies within v_max·Δt + `confirm_radius_m` of it (one look-alike facade is not enough)
+    confirm_window_s: float = 3.0
+    confirm_radius_m: float = 5.0
 
 
 @dataclass(frozen=True)

@@ -109,11 +109,6 @@ def test_gps_mode_sigma0_recall_at_5m(gps0):
     assert gps0["r5"] >= 0.80
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="open in issue 7: at sigma = 30 m neither a GPS heading nor a PnP track exists while acquiring, "
-    "so the filter trails the walker (mean APE +84 % on the demo database, target <= +30 %)",
-)
 def test_gps_mode_sigma30_mean_ape_rises_at_most_30_percent(run_cli, chain, gps0):
     s30 = _localize_and_score(run_cli, chain, "gps30", chain["seqs"][30], "--mode", "gps")
     assert s30["ape_mean"] <= 1.30 * gps0["ape_mean"]

@@ -206,20 +206,23 @@ def test_gps_mode_localizes_a_walk(world, tile):
     for (k, t, img), C in zip(frames, truth, strict=True):
         gps = (C[0] + rng.normal(0, 4), C[1] + rng.normal(0, 4), 5.0)
         res = loc.process(FrameInput(str(k), t, img, gps))
-        assert res.status == "localized", res
         assert math.hypot(res.pnp_easting - C[0], res.pnp_northing - C[1]) < 0.5
+        if k == 0:  # acquisition: the first PnP position waits for a second one that agrees with it
+            assert res.status == "unconfirmed" and res.easting is None, res
+            continue
+        assert res.status == "localized", res
         errs.append(math.hypot(res.easting - C[0], res.northing - C[1]))
         assert 1 <= res.candidates <= LocalizerConfig().top_k
         assert res.inliers >= 40
         assert res.sigma_r_m == pytest.approx(2.0)  # sub-pixel RMSE over 40+ inliers clips to the floor
         assert res.heading_deg == pytest.approx(20.0, abs=1.0)
     assert max(errs) < 1.0
-    assert loc.radius.scale == 0.5  # 12 successes: λ at its floor
+    assert loc.radius.scale == 0.5  # 11 successes: λ at its floor
 
 
 def test_gps_mode_statuses_for_frames_that_cannot_localize(world, tile):
     replay = Replay()
-    frames, truth = walk(world, replay, 3)
+    frames, truth = walk(world, replay, 4)
     loc = make_localizer(tile, replay, "gps")
     k, t, img = frames[0]
     assert loc.process(FrameInput("0", t, img, None)).status == "no_prior"  # no GPS, no state yet
@@ -229,9 +232,11 @@ def test_gps_mode_statuses_for_frames_that_cannot_localize(world, tile):
     assert r.easting is None and r.gps_easting == truth[1][0]  # no filter yet: no estimate, the fix is reported
     far = loc.process(FrameInput("2", 0.4, frames[2][2], (E0 + 5000, N0, 5.0)))
     assert far.status == "no_candidates"
-    ok = loc.process(FrameInput("3", 0.6, frames[2][2], (truth[2][0], truth[2][1], 5.0)))
+    pending = loc.process(FrameInput("3", 0.6, frames[2][2], (truth[2][0], truth[2][1], 5.0)))
+    assert pending.status == "unconfirmed" and pending.easting is None
+    ok = loc.process(FrameInput("4", 0.8, frames[3][2], (truth[3][0], truth[3][1], 5.0)))
     assert ok.status == "localized"
-    back = loc.process(FrameInput("4", 0.1, frames[1][2], (truth[1][0], truth[1][1], 5.0)))
+    back = loc.process(FrameInput("5", 0.1, frames[1][2], (truth[1][0], truth[1][1], 5.0)))
     assert back.status == "time_backwards"
     assert (back.easting, back.northing) == (ok.easting, ok.northing)
 
@@ -241,8 +246,9 @@ def test_gate_rejects_a_gross_jump(world, tile):
     frames, truth = walk(world, replay, 4)
     # the raw GPS fix as the search centre, so the jumped fix reaches the far candidates and only the gate is left
     loc = make_localizer(tile, replay, "gps", cfg=LocalizerConfig(fuse_gps_prior=False))
-    for (k, t, img), C in zip(frames[:3], truth[:3], strict=True):
-        assert loc.process(FrameInput(str(k), t, img, (C[0], C[1], 2.0))).status == "localized"
+    statuses = [loc.process(FrameInput(str(k), t, img, (C[0], C[1], 2.0))).status
+                for (k, t, img), C in zip(frames[:3], truth[:3], strict=True)]  # fmt: skip
+    assert statuses == ["unconfirmed", "localized", "localized"]
     # the query that sees the facade 60 m further east, with GPS pointing there: PnP lands ~60 m away
     f, idx = world.view((E0 + 150, N0 + 3, 1.6), 20.0, 0.04, 0.7, 900)
     img = replay.add(99, f, global_of(f, world, idx))
@@ -267,9 +273,10 @@ def test_free_mode_cold_start_by_global_retrieval(world, tile):
     replay = Replay()
     frames, truth = walk(world, replay, 2)
     loc = make_localizer(tile, replay, "free")
-    res = loc.process(FrameInput("0", 0.0, frames[0][2], None))
+    assert loc.process(FrameInput("0", 0.0, frames[0][2], None)).status == "unconfirmed"
+    res = loc.process(FrameInput("1", 0.2, frames[1][2], None))
     assert res.status == "localized"
-    assert math.hypot(res.easting - truth[0][0], res.northing - truth[0][1]) < 0.5
+    assert math.hypot(res.easting - truth[1][0], res.northing - truth[1][1]) < 0.5
 
 
 def test_street_graph_straight_and_junction():
@@ -335,5 +342,8 @@ def test_gps_mode_between_fixes_uses_the_latest_fix_until_the_filter_exists(worl
     # 1 Hz GPS: frame 1 has no fix; the fix of frame 0 (sigma 3 + 2.5·0.2 m) centres the search
     assert loc._aged_fix(0.2) == pytest.approx((truth[0][0], truth[0][1], 3.5))
     res = loc.process(FrameInput("1", 0.2, frames[1][2], None))
-    assert res.status == "localized" and res.gps_easting is None
-    assert math.hypot(res.easting - truth[1][0], res.northing - truth[1][1]) < 0.5
+    assert res.status == "unconfirmed" and res.gps_easting is None
+    assert math.hypot(res.pnp_easting - truth[1][0], res.pnp_northing - truth[1][1]) < 0.5
+    res = loc.process(FrameInput("2", 0.4, frames[2][2], None))
+    assert res.status == "localized"
+    assert math.hypot(res.easting - truth[2][0], res.northing - truth[2][1]) < 0.5

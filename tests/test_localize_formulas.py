@@ -20,7 +20,14 @@ from spotter.localize.kalman import (
 )
 from spotter.localize.output import heading_quaternion
 from spotter.localize.pose import solve_pnp, unique_correspondences
-from spotter.localize.priors import GpsHeading, SearchRadius, angle_diff_deg, gate_threshold_free, gate_threshold_gps
+from spotter.localize.priors import (
+    GpsHeading,
+    GpsMotion,
+    SearchRadius,
+    angle_diff_deg,
+    gate_threshold_free,
+    gate_threshold_gps,
+)
 
 CFG = LocalizerConfig()
 
@@ -228,3 +235,67 @@ def test_prediction_falls_back_to_the_pnp_track_when_the_gps_heading_is_untruste
     assert Localizer._prediction_motion(off, 5.2, untrusted) is untrusted
     free = SimpleNamespace(mode="free", cfg=cfg, track_est=track)
     assert Localizer._prediction_motion(free, 5.2, untrusted) is untrusted
+
+
+def test_gps_heading_needs_three_standard_errors_and_a_plausible_speed():
+    # 6 fixes, 1 s apart, sigma 1 m: Sxx = 17.5, slope SE = 1/√17.5 m/s, displacement SE over 5 s = 1.195 m
+    se = 5.0 / math.sqrt(17.5)
+    for speed, trusted in ((0.70, False), (0.75, True)):  # 3·SE = 3.586 m: 3.5 m of motion is not enough, 3.75 is
+        h = GpsHeading(CFG)
+        for k in range(6):
+            h.add(float(k), 0.0, speed * k, 1.0)
+        assert (h.estimate().heading_deg is not None) is trusted, (speed * 5.0, 3 * se)
+    fast = GpsHeading(CFG)
+    for k in range(6):  # 5.1 m/s > 2·v_max = 5 m/s: outlying fixes, not walking
+        fast.add(float(k), 5.1 * k, 0.0, 1.0)
+    assert fast.estimate() == GpsMotion(None, None)
+
+
+def test_gps_consistency_threshold_and_divergence():
+    from spotter.localize.priors import GpsConsistency
+
+    check = GpsConsistency(CFG)
+    # offsets of 40 m east from fixes with sigma 30: 3·30/√n + 15 = 105, 78.6, 67.0 m for n = 1, 2, 3
+    for k, expected in enumerate((105.0, 15.0 + 90.0 / math.sqrt(2), 15.0 + 90.0 / math.sqrt(3))):
+        check.add(float(k), np.array([140.0, 0.0]), np.array([100.0, 0.0]), 30.0)
+        assert check.threshold() == pytest.approx(expected)
+        assert not check.diverged()  # n < 3 never diverges; at n = 3, 40 m < 67 m
+    far = GpsConsistency(CFG)
+    for k in range(3):  # the filter locked 120 m from where the fixes scatter (±30 m around the truth)
+        far.add(float(k), np.array([30.0 * (-1) ** k, 0.0]), np.array([120.0, 0.0]), 30.0)
+    assert far.diverged()  # |mean offset| = 110 m > 67 m
+    for k in range(3, 14):  # the window keeps 10 s: the old offsets age out
+        far.add(float(k), np.array([120.0, 0.0]), np.array([120.0, 0.0]), 30.0)
+    assert len(far.offsets) == 11 and not far.diverged()
+
+
+def test_acquisition_needs_two_agreeing_pnp_positions():
+    from types import SimpleNamespace
+
+    from spotter.localize.engine import Localizer
+
+    eng = SimpleNamespace(cfg=CFG, pending=None)
+    assert not Localizer._confirmed(eng, 0.0, np.array([0.0, 0.0]))
+    # reach after 0.4 s: 2.5·0.4 + 5 = 6 m
+    assert not Localizer._confirmed(eng, 0.4, np.array([6.1, 0.0]))  # too far: it becomes the pending one
+    assert Localizer._confirmed(eng, 0.8, np.array([6.1, 5.9]))  # 5.9 m from (6.1, 0) within 6 m
+    assert eng.pending is None
+    assert not Localizer._confirmed(eng, 1.0, np.array([0.0, 0.0]))
+    assert not Localizer._confirmed(eng, 1.0 + CFG.confirm_window_s + 0.1, np.array([0.0, 0.0]))  # too late
+
+
+def test_gps_gate_uses_the_tighter_of_fix_and_filter_sigma():
+    from types import SimpleNamespace
+
+    from spotter.localize.engine import Localizer
+
+    kf = KalmanFilter2D(np.zeros(2), 3.0)
+    eng = SimpleNamespace(mode="gps", cfg=CFG, kf=kf)
+    prev = np.array([1.0, 2.0])
+    ref, tau = Localizer._gate_reference(eng, prev, (0.0, 0.0, 30.0), GpsMotion(None, 1.0), 0.2, 0.2)
+    assert ref is prev and tau == pytest.approx(3.0 + 1.5 * 0.2 + 22.0)  # σ_KF 3 m < σ_GPS 30 m
+    _, tau0 = Localizer._gate_reference(eng, prev, (0.0, 0.0, 0.0), GpsMotion(None, 1.0), 0.2, 0.2)
+    assert tau0 == pytest.approx(0.0 + 0.3 + 22.0)  # a perfect fix
+    eng.kf = None
+    ref, tau = Localizer._gate_reference(eng, None, (5.0, 6.0, 30.0), GpsMotion(None, None), 0.2, 0.2)
+    assert ref.tolist() == [5.0, 6.0] and tau == pytest.approx(30.0 + 2.5 * 0.2 + 22.0)

@@ -2,7 +2,9 @@
 
 Each frame: query features + global descriptor -> candidates (spatial / street-graph region, heading filter,
 top-K cosine) -> matching in similarity order with homography MAGSAC and early stop -> pooled SQPnP ->
-jump gate -> Kalman update. Every frame gets a record with a status; nothing here stops a run.
+jump gate -> Kalman update. Beyond the paper: the first PnP position starts the filter only once a second one
+agrees with it, and in GPS mode a filter that the GPS fixes persistently disown is dropped and re-acquired.
+Every frame gets a record with a status; nothing here stops a run.
 """
 
 from __future__ import annotations
@@ -18,7 +20,14 @@ from spotter.errors import InputError
 from spotter.localize import retrieval, verify
 from spotter.localize.kalman import KalmanFilter2D, OdometryAligner, fallback_process_sigma, measurement_sigma
 from spotter.localize.pose import PnpResult, solve_pnp, unique_correspondences
-from spotter.localize.priors import GpsHeading, GpsMotion, SearchRadius, gate_threshold_free, gate_threshold_gps
+from spotter.localize.priors import (
+    GpsConsistency,
+    GpsHeading,
+    GpsMotion,
+    SearchRadius,
+    gate_threshold_free,
+    gate_threshold_gps,
+)
 from spotter.localize.streetgraph import StreetGraph
 from spotter.localize.tilestore import TileStore, ViewIndex
 from spotter.vision.features.base import Features, LocalFeatureExtractor, Matcher
@@ -31,6 +40,7 @@ STATUSES = (
     "no_candidates",
     "too_few_inliers",
     "predicted_only",
+    "unconfirmed",
     "no_prior",
     "time_backwards",
 )
@@ -104,11 +114,13 @@ class Localizer:
         self.motion_est = GpsHeading(cfg)
         self.track_est = GpsHeading(cfg)  # the same estimator over accepted PnP positions
         self.aligner = OdometryAligner(cfg)
+        self.gps_check = GpsConsistency(cfg)
         self.kf: KalmanFilter2D | None = None
         self.t_prev: float | None = None
         self.t_success: float | None = None
         self.heading: float | None = None
         self.last_fix: tuple[float, float, float, float] | None = None  # t, easting, northing, sigma
+        self.pending: tuple[float, np.ndarray] | None = None  # acquisition: a PnP position awaiting confirmation
         self._graph: tuple[tuple[str, ...], StreetGraph, np.ndarray] | None = None
         if start is not None:
             self.kf = KalmanFilter2D(np.asarray(start, float), cfg.sigma_p0_m)
@@ -138,6 +150,8 @@ class Localizer:
         prev = None if self.kf is None else self.kf.x.copy()
         if self.kf is not None:
             self._predict(fin, self._prediction_motion(fin.t, motion), dt, dt_succ)
+            if self.mode == "gps" and fin.gps is not None and self._diverged_from_gps(fin.t, fin.gps):
+                prev = None
         ms["filter"] += _ms(tic)
 
         tic = time.perf_counter()
@@ -166,6 +180,9 @@ class Localizer:
             self.radius.record(False)
             ms["filter"] += _ms(tic)
             return self._record(fin, "rejected_by_gate", pnp, attempt.tried, sigma_r, ms)
+        if self.kf is None and not self._confirmed(fin.t, z):
+            ms["filter"] += _ms(tic)
+            return self._record(fin, "unconfirmed", pnp, attempt.tried, sigma_r, ms)
         if self.kf is None:
             self.kf = KalmanFilter2D(z, self.cfg.sigma_p0_m)
         else:
@@ -202,6 +219,28 @@ class Localizer:
             self.kf.predict(cfg.sigma_q_odo_m, disp)
         else:
             self.kf.predict(fallback_process_sigma(cfg, dt_succ, dt))
+
+    def _confirmed(self, t: float, z: np.ndarray) -> bool:
+        """Acquisition: whether z agrees with the pending PnP position; if not, z becomes the pending one."""
+        if self.pending is not None:
+            t0, z0 = self.pending
+            reach = self.cfg.v_max_mps * (t - t0) + self.cfg.confirm_radius_m
+            if t - t0 <= self.cfg.confirm_window_s and float(np.linalg.norm(z - z0)) <= reach:
+                self.pending = None
+                return True
+        self.pending = (t, z.copy())
+        return False
+
+    def _diverged_from_gps(self, t: float, gps: tuple[float, float, float]) -> bool:
+        """Re-acquire (drop the filter, reset the radius and the track) when the GPS fixes disown the filter."""
+        self.gps_check.add(t, np.array(gps[:2]), self.kf.x, gps[2])
+        if not self.gps_check.diverged():
+            return False
+        self.kf = None
+        self.gps_check.clear()
+        self.track_est.fixes.clear()
+        self.radius.scale = self.cfg.lambda_init
+        return True
 
     def _prediction_motion(self, t: float, gps_motion: GpsMotion) -> GpsMotion:
         """GPS motion when its heading is trusted; else, if enabled, the motion of the recent accepted PnP track.
@@ -243,7 +282,10 @@ class Localizer:
     ) -> tuple[np.ndarray | None, float]:
         """Where a new PnP position is compared against, and the jump-gate threshold τ."""
         if self.mode == "gps":
-            sigma = gps[2] if gps is not None else (self.kf.sigma_m if self.kf is not None else 0.0)
+            # not in the paper: once the filter is tighter than the fix, its own sigma bounds the jump (with σ = 30 m
+            # GPS the paper's τ passes look-alike facades 30-50 m from a well-tracked position)
+            sigmas = [s for s in (gps[2] if gps else None, self.kf.sigma_m if self.kf else None) if s is not None]
+            sigma = min(sigmas, default=0.0)
             tau = gate_threshold_gps(self.cfg, sigma, motion.speed_mps, dt)
             if prev is not None:
                 return prev, tau

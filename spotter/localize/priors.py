@@ -44,8 +44,8 @@ class GpsHeading:
     """Walking direction from the GPS displacement over a sliding window (~6 s).
 
     Velocity is the least-squares slope of position over time in the window. The heading is trusted once the
-    net displacement reaches `heading_min_disp_m` (2 m) and also exceeds twice its standard error under the
-    fixes' sigma, so that noise alone (σ = 30 m GPS jitter) does not pass for motion.
+    net displacement reaches `heading_min_disp_m` (2 m) and also exceeds `heading_trust_se` (3) standard errors
+    under the fixes' sigma, so that noise alone (σ = 30 m GPS jitter) does not pass for motion.
     """
 
     def __init__(self, cfg: LocalizerConfig) -> None:
@@ -67,15 +67,52 @@ class GpsHeading:
         if sxx <= 0:
             return GpsMotion(None, None)
         vel = tc @ (xy - xy.mean(axis=0)) / sxx
+        if float(np.hypot(*vel)) > 2.0 * self.cfg.v_max_mps:
+            # twice the fastest motion the engine allows: outlying fixes, not motion (neither is trusted)
+            return GpsMotion(None, None)
         span = float(t[-1] - t[0])
         disp = float(np.hypot(*vel)) * span
         # standard error of the slope per axis is sigma/sqrt(Sxx); the displacement over the span scales with it
         disp_se = float(np.sqrt(np.mean(sigma**2) / sxx)) * span
         # the speed is usable when GPS noise moves the window's displacement by less than the trust distance
         speed = float(np.hypot(*vel)) if disp_se < self.cfg.heading_min_disp_m else None
-        if disp < max(self.cfg.heading_min_disp_m, 2.0 * disp_se):
+        if disp < max(self.cfg.heading_min_disp_m, self.cfg.heading_trust_se * disp_se):
             return GpsMotion(None, speed)
         return GpsMotion(math.degrees(math.atan2(vel[0], vel[1])) % 360.0, speed)
+
+
+class GpsConsistency:
+    """Whether the filter has drifted away from what the GPS fixes say, judged over a sliding window.
+
+    Not in the paper: a PnP lock on a look-alike facade tens of metres away is self-sustaining (the search is
+    centred on the filter and the jump gate rejects the true place). Each GPS fix's offset from the filter is
+    kept; when n >= `gps_check_min_fixes` offsets average farther than 3·σ/√n + margin (σ the RMS fix sigma),
+    no zero-mean GPS error of that sigma explains it and the filter is declared diverged.
+    """
+
+    def __init__(self, cfg: LocalizerConfig) -> None:
+        self.cfg = cfg
+        self.offsets: deque[tuple[float, float, float, float]] = deque()  # t, d_easting, d_northing, sigma
+
+    def add(self, t: float, fix: np.ndarray, estimate: np.ndarray, sigma_m: float) -> None:
+        d = np.asarray(fix, float) - np.asarray(estimate, float)
+        self.offsets.append((t, float(d[0]), float(d[1]), float(sigma_m)))
+        while self.offsets and t - self.offsets[0][0] > self.cfg.gps_check_window_s:
+            self.offsets.popleft()
+
+    def threshold(self) -> float:
+        """3·σ_rms/√n + margin over the offsets in the window."""
+        sigma = np.asarray([o[3] for o in self.offsets], float)
+        return 3.0 * float(np.sqrt(np.mean(sigma**2) / len(sigma))) + self.cfg.gps_check_margin_m
+
+    def diverged(self) -> bool:
+        if len(self.offsets) < self.cfg.gps_check_min_fixes:
+            return False
+        mean = np.mean([o[1:3] for o in self.offsets], axis=0)
+        return float(np.hypot(*mean)) > self.threshold()
+
+    def clear(self) -> None:
+        self.offsets.clear()
 
 
 def angle_diff_deg(a, b):
