@@ -19,7 +19,7 @@ from spotter.errors import InputError
 from spotter.geo import Projector
 from spotter.localize.sequence import read_sequence
 
-SCORE_KEYS = {"ape_mean", "ape_median", "r3", "r5", "r10", "fps", "frames"}
+SCORE_KEYS = {"ape_mean", "ape_median", "r3", "r5", "r10", "fps", "frames", "with_estimate"}
 DB_KEYS = {"viewpoints", "tiles", "bytes", "bytes_per_viewpoint", "build_seconds", "viewpoints_per_second"}
 EPSG = 32635  # Helsinki's UTM zone
 ORIGIN = (385_000.0, 6_672_000.0)
@@ -150,7 +150,7 @@ def _check_scores(s: dict) -> None:
     assert set(s) == SCORE_KEYS
     assert s["frames"] > 0
     for k in ("r3", "r5", "r10"):
-        assert 0.0 <= s[k] <= 1.0
+        assert 0.0 <= s[k] <= s["with_estimate"] <= 1.0
     for k in ("ape_mean", "ape_median", "fps"):
         assert s[k] is None or math.isfinite(s[k])
 

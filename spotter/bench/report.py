@@ -8,8 +8,8 @@ from typing import Any
 
 from spotter.bench.runner import BenchState
 
-SCORE_HEAD = "| APE mean (m) | APE median (m) | R@3m (%) | R@5m (%) | R@10m (%) | FPS | frames |"
-SCORE_RULE = "|---:|---:|---:|---:|---:|---:|---:|"
+SCORE_HEAD = "| APE mean (m) | APE median (m) | R@3m (%) | R@5m (%) | R@10m (%) | FPS | frames | with estimate (%) |"
+SCORE_RULE = "|---:|---:|---:|---:|---:|---:|---:|---:|"
 
 
 def _num(v: float | None, digits: int = 2) -> str:
@@ -19,7 +19,8 @@ def _num(v: float | None, digits: int = 2) -> str:
 def _score_cells(s: dict[str, Any]) -> str:
     pct = [_num(None if s[k] is None else 100.0 * s[k], 1) for k in ("r3", "r5", "r10")]
     return (
-        f"| {_num(s['ape_mean'])} | {_num(s['ape_median'])} | {' | '.join(pct)} | {_num(s['fps'], 1)} | {s['frames']} |"
+        f"| {_num(s['ape_mean'])} | {_num(s['ape_median'])} | {' | '.join(pct)} | {_num(s['fps'], 1)} | {s['frames']} "
+        f"| {_num(100.0 * s['with_estimate'], 1)} |"
     )
 
 
@@ -48,8 +49,9 @@ def markdown(state: BenchState, data: dict[str, Any], plots: list[Path]) -> str:
         "(the CPUs may be shared, so speeds are lower bounds).",
         f"Wall time of this run: {state.wall_seconds:.0f} s ({state.reused['done']} runs computed, "
         f"{state.reused['reused']} reused). All data is simulated (`spotter.sim`); APE is the horizontal position "
-        "error against ground truth, R@k the fraction of all frames within k m, FPS the localizer's own per-frame "
-        "time (image decode excluded); – where a method does no per-frame computation (GPS only, odometry).",
+        "error against ground truth over the frames that have an estimate (the last column: how many do), R@k the "
+        "fraction of all frames within k m, FPS the localizer's own per-frame time (image decode excluded); – "
+        "where a method does no per-frame computation (GPS only, odometry).",
         "",
         "## Table III — overall accuracy and speed",
         "",

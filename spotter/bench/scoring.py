@@ -1,7 +1,8 @@
 """Scores pooled over several sequences: every ground-truth frame of every sequence counts once.
 
 Per-sequence errors come from spotter.eval (the same APE and FPS as `spotter evaluate`); pooling keeps the
-paper's definitions: APE mean/median over frames with an estimate, R@k over all frames, FPS = frames / time.
+paper's definitions: APE mean/median over frames with an estimate, R@k over all frames, FPS = frames / time;
+`with_estimate` is the fraction of frames that have an estimate at all (the APE columns cover only those).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from spotter.eval.metrics import THRESHOLDS_M, frame_errors
 from spotter.eval.trajectory import read_trajectory
 from spotter.localize.sequence import read_ground_truth
 
-SCORE_KEYS = ("ape_mean", "ape_median", "r3", "r5", "r10", "fps", "frames")
+SCORE_KEYS = ("ape_mean", "ape_median", "r3", "r5", "r10", "fps", "frames", "with_estimate")
 
 
 def sequence_errors(pred_csv: Path, gt_csv: Path) -> tuple[np.ndarray, list[float]]:
@@ -45,6 +46,7 @@ def pooled_scores(runs: list[tuple[Path, Path]]) -> dict[str, Any]:
         "r10": recalls[2],
         "fps": len(ms) / total_s if total_s > 0 else None,
         "frames": n,
+        "with_estimate": len(ok) / n if n else 0.0,
     }
 
 
