@@ -238,6 +238,8 @@ def test_cli_bad_input_exits_2(tmp_path, run_cli):
     assert res.code == 2 and res.err.strip() == "spotter: error: --around needs --radius"
     res = run_cli("bundle", "--catalog", tmp_path / "c", "--bbox", "0,0,1,1", "--out", tmp_path / "b")
     assert res.code == 2 and res.err.strip() == "spotter: error: no tiles to bundle in that area"
+    res = run_cli("refresh", "--catalog", tmp_path / "c", "--workers", "0")
+    assert res.code == 2 and res.err.strip() == "spotter: error: --workers must be at least 1, got 0"
 
 
 def test_codebook_sample_is_spread_over_the_region():

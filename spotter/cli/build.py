@@ -86,14 +86,22 @@ def refresh(
     catalog: Path = typer.Option(..., help="Catalog folder."),
     max_age: float = typer.Option(None, help="Rebuild tiles older than this many days."),
     config: Path = typer.Option(None, help="YAML configuration file."),
+    workers: int = typer.Option(2, help="Local Dask worker processes."),
+    dask_address: str = typer.Option(None, help="Address of an existing Dask scheduler."),
 ) -> None:
     """Rebuild only the stale tiles of a catalog."""
+    from catalog.folder import Catalog
     from flows.run import run_refresh
 
+    Catalog.open(catalog)  # a missing catalog is a usage error before any server starts
     if config is not None:
-        SpotterConfig.from_yaml(config)  # bad YAML is a usage error before any cluster starts
+        SpotterConfig.from_yaml(config)  # so is bad YAML
+    if dask_address is None and workers < 1:
+        raise InputError(f"--workers must be at least 1, got {workers}")
     with _live_progress() as (on_start, on_progress):
-        summary = run_refresh(catalog, max_age, config, on_start=on_start, on_progress=on_progress)
+        summary = run_refresh(
+            catalog, max_age, config, workers, dask_address, on_start=on_start, on_progress=on_progress
+        )
     _print_summary(summary)
     if any(b["failed"] for b in summary["builds"]):
         raise typer.Exit(1)
