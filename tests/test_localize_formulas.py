@@ -299,3 +299,19 @@ def test_gps_gate_uses_the_tighter_of_fix_and_filter_sigma():
     eng.kf = None
     ref, tau = Localizer._gate_reference(eng, None, (5.0, 6.0, 30.0), GpsMotion(None, None), 0.2, 0.2)
     assert ref.tolist() == [5.0, 6.0] and tau == pytest.approx(30.0 + 2.5 * 0.2 + 22.0)
+
+
+def test_divergence_drops_the_filter_and_restarts_the_search():
+    from types import SimpleNamespace
+
+    from spotter.localize.engine import Localizer
+    from spotter.localize.priors import GpsConsistency
+
+    track, radius = GpsHeading(CFG), SearchRadius(CFG)
+    track.add(0.0, 120.0, 0.0, 2.0)
+    radius.record(True)
+    eng = SimpleNamespace(cfg=CFG, kf=KalmanFilter2D(np.array([120.0, 0.0]), 2.0), gps_check=GpsConsistency(CFG),
+                          track_est=track, radius=radius)  # fmt: skip
+    assert [Localizer._diverged_from_gps(eng, float(k), (0.0, 0.0, 30.0)) for k in range(3)] == [False, False, True]
+    assert eng.kf is None and len(track.fixes) == 0 and radius.scale == CFG.lambda_init
+    assert len(eng.gps_check.offsets) == 0

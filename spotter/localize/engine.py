@@ -238,8 +238,8 @@ class Localizer:
             return False
         self.kf = None
         self.gps_check.clear()
-        self.track_est.fixes.clear()
-        self.radius.scale = self.cfg.lambda_init
+        self.track_est.clear()
+        self.radius.reset()
         return True
 
     def _prediction_motion(self, t: float, gps_motion: GpsMotion) -> GpsMotion:

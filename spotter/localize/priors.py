@@ -31,6 +31,10 @@ class SearchRadius:
         else:
             self.scale = min(self.cfg.lambda_max, self.scale * self.cfg.lambda_failure)
 
+    def reset(self) -> None:
+        """Back to λ_init (a re-acquisition starts the search as wide as the first frame's)."""
+        self.scale = self.cfg.lambda_init
+
 
 @dataclass(frozen=True)
 class GpsMotion:
@@ -56,6 +60,9 @@ class GpsHeading:
         self.fixes.append((t, easting, northing, sigma_m))
         while self.fixes and t - self.fixes[0][0] > self.cfg.heading_window_s:
             self.fixes.popleft()
+
+    def clear(self) -> None:
+        self.fixes.clear()
 
     def estimate(self) -> GpsMotion:
         if len(self.fixes) < 2:
