@@ -4,12 +4,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
+from pathlib import Path
 from typing import Any
 
 from spotter.catalog.folder import Catalog
 from spotter.catalog.records import TileRecord
 from spotter.config import SpotterConfig
-from spotter.region import RegionSpec, load_map
+from spotter.imagery.base import ImageryProvider, Viewpoint
+from spotter.region import RegionSpec, load_map, make_region_provider, region_viewpoints
 
 
 @dataclass(frozen=True)
@@ -90,3 +92,41 @@ def find_stale_tiles(
         same = cfg.hash() == entry["config_hash"] and osm_sha == entry["osm"]["sha256"]
         expected[name] = RegionExpectation(cfg.hash(), entry["codebook_id"] if same else None, osm_sha)
     return find_stale(cat.records(), expected, datetime.now(UTC), max_age_days, newer_imagery)
+
+
+def ask_provider(
+    provider: ImageryProvider, records: list[TileRecord], viewpoints: dict[str, list[Viewpoint]]
+) -> dict[str, str]:
+    """Tile id -> a capture date newer than the tile's newest (`capture_date_max`), for the tiles where the
+    provider has one; a provider that cannot be asked (sim, folder) answers nothing."""
+    ask = getattr(provider, "newer_capture", None)
+    if ask is None:
+        return {}
+    out = {}
+    for rec in records:
+        newer = ask(rec.tile_id, viewpoints.get(rec.tile_id, []), rec.capture_date_max or "")
+        if newer:
+            out[rec.tile_id] = newer
+    return out
+
+
+def provider_newer_imagery(catalog_dir: str, config_path: str | None = None) -> dict[str, str]:
+    """Ask each region's imagery provider, tile by tile, whether it has newer imagery (see `ask_provider`).
+
+    Cheap and rate-limited: Mapillary answers with one capture-time-filtered search per tile, Street View with
+    one free metadata call per sample location, through the provider's (shared) request limiter."""
+    cat = Catalog.open(catalog_dir)
+    cache = Path(cat.root) / "cache" / "imagery"  # where builds keep the imagery cache and shared rate limit
+    records = cat.records()
+    out: dict[str, str] = {}
+    for name, entry in cat.info()["regions"].items():
+        spec = RegionSpec.from_dict(entry["spec"])
+        cfg = region_config(entry, config_path)
+        mine = [r for r in records if r.region == name]
+        if not mine:
+            continue
+        provider = make_region_provider(spec, cfg, cache)
+        if not hasattr(provider, "newer_capture"):
+            continue
+        out.update(ask_provider(provider, mine, region_viewpoints(spec, cfg, cache)))
+    return out

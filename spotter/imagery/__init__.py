@@ -1,7 +1,9 @@
-"""Imagery providers behind one interface, chosen by a spec string: 'sim', 'gsv' or 'folder:PATH'.
+"""Imagery providers behind one interface, chosen by a spec string: 'sim', 'gsv', 'mapillary' or 'folder:PATH'.
 
 `make_provider` builds the name from the `PROVIDERS` registry; each factory imports its provider lazily,
 so asking for `folder` never imports the simulator or requests. Only `folder` takes a path after the colon.
+The HTTP providers share one request rate among every process that builds into the same catalog: with a
+cache folder, their limiter is a token bucket in a file there (`spotter.imagery.ratelimit`).
 """
 
 from __future__ import annotations
@@ -18,6 +20,16 @@ from spotter.registry import Registry
 __all__ = ["PROVIDERS", "Crop", "FetchError", "ImageryProvider", "Viewpoint", "make_provider"]
 
 GSV_URL_ENV = "SPOTTER_GSV_BASE_URL"  # points the gsv client at another endpoint (e.g. the simulator's server)
+MAPILLARY_URL_ENV = "SPOTTER_MAPILLARY_BASE_URL"  # likewise for the mapillary client (the simulator's emulator)
+
+
+def shared_limiter(cache_dir: Path | None, name: str, rate_per_s: float):
+    """The request-rate limiter all workers of a catalog share (a file in its imagery cache); None without one."""
+    if cache_dir is None:
+        return None
+    from spotter.imagery.ratelimit import SharedTokenBucket
+
+    return SharedTokenBucket(cache_dir / f"rate-{name}.bucket", rate_per_s)
 
 
 def _sim(region: Any, epsg: int | None, cache_dir: Path | None, cfg: SpotterConfig) -> ImageryProvider:
@@ -35,7 +47,32 @@ def _gsv(region: Any, epsg: int | None, cache_dir: Path | None, cfg: SpotterConf
         raise InputError("imagery 'gsv' needs the region's EPSG code")
     base = os.environ.get(GSV_URL_ENV) or "https://maps.googleapis.com"
     im = cfg.imagery
-    return GsvProvider(epsg, base_url=base, cache_dir=cache_dir, rate_per_s=im.rate_per_s, retries=im.retries)
+    return GsvProvider(
+        epsg,
+        base_url=base,
+        cache_dir=cache_dir,
+        rate_per_s=im.rate_per_s,
+        retries=im.retries,
+        limiter=shared_limiter(cache_dir, "gsv", im.rate_per_s),
+    )
+
+
+def _mapillary(region: Any, epsg: int | None, cache_dir: Path | None, cfg: SpotterConfig) -> ImageryProvider:
+    from spotter.imagery.mapillary import MapillaryProvider
+
+    if epsg is None:
+        raise InputError("imagery 'mapillary' needs the region's EPSG code")
+    im = cfg.imagery
+    return MapillaryProvider(
+        epsg,
+        base_url=os.environ.get(MAPILLARY_URL_ENV) or "https://graph.mapillary.com",
+        cache_dir=cache_dir,
+        rate_per_s=im.rate_per_s,
+        retries=im.retries,
+        tile_size_m=cfg.tiles.size_m,
+        width=max(im.width, im.height),
+        limiter=shared_limiter(cache_dir, "mapillary", im.rate_per_s),
+    )
 
 
 def _folder(
@@ -55,6 +92,7 @@ def _folder(
 PROVIDERS: Registry[ImageryProvider] = Registry("imagery")
 PROVIDERS.add("sim", _sim)
 PROVIDERS.add("gsv", _gsv)
+PROVIDERS.add("mapillary", _mapillary)
 PROVIDERS.add("folder", _folder)
 
 
@@ -66,7 +104,7 @@ def make_provider(
     cache_dir: str | Path | None = None,
     cfg: SpotterConfig | None = None,
 ) -> ImageryProvider:
-    """The provider for `spec` ('sim' | 'gsv' | 'folder:PATH'); `region` is the SimCity for 'sim'."""
+    """The provider for `spec` ('sim' | 'gsv' | 'mapillary' | 'folder:PATH'); `region` is the SimCity for 'sim'."""
     name, sep, arg = spec.partition(":")
     options = {"path": arg} if sep else {}
     cache = Path(cache_dir) if cache_dir is not None else None

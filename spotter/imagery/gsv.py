@@ -31,6 +31,7 @@ from spotter.errors import InputError
 from spotter.geo import Projector
 from spotter.imagery.base import Crop, FetchError, Viewpoint
 from spotter.imagery.cache import RequestCache
+from spotter.imagery.ratelimit import Limiter
 from spotter.secrets import Secret, install_redaction, redact
 
 log = logging.getLogger(__name__)
@@ -155,6 +156,7 @@ class GsvProvider:
         session: requests.Session | None = None,
         sleep: Callable[[float], None] = time.sleep,
         seed: int | None = None,
+        limiter: Limiter | None = None,
     ) -> None:
         install_redaction()
         self.epsg = int(epsg)
@@ -168,7 +170,7 @@ class GsvProvider:
         self.backoff_s = float(backoff_s)
         self.max_backoff_s = float(max_backoff_s)
         self._sleep = sleep
-        self._bucket = TokenBucket(rate_per_s, sleep=sleep)
+        self._bucket: Limiter = limiter or TokenBucket(rate_per_s, sleep=sleep)  # a SharedTokenBucket spans processes
         self._shared_session = session
         self._local = threading.local()  # one requests.Session per thread: Sessions are not thread-safe
         self._rng = random.Random(seed)
@@ -209,11 +211,13 @@ class GsvProvider:
         camera = Camera(Intrinsics.from_fov(w, h, fov), Pose.from_heading((e, n, CAMERA_HEIGHT_M), heading, pitch))
         return Crop(snapped, rgb, camera, pano_id=meta["pano_id"], capture_date=meta.get("date", ""))
 
-    def metadata(self, viewpoint: Viewpoint) -> dict[str, Any]:
-        """Nearest pano to the viewpoint: {'pano_id', 'lat', 'lng', 'date'}; FetchError('zero_results') if none."""
+    def metadata(self, viewpoint: Viewpoint, fresh: bool = False) -> dict[str, Any]:
+        """Nearest pano to the viewpoint: {'pano_id', 'lat', 'lng', 'date'}; FetchError('zero_results') if none.
+
+        `fresh` asks the service even when the cache holds an answer (and caches the new one)."""
         lat, lng = self._proj.to_latlon(viewpoint.easting, viewpoint.northing)
         params = {"location": f"{float(lat):.7f},{float(lng):.7f}", "radius": str(self.radius_m), "source": self.source}
-        record = self.cache.get_json(METADATA_PATH, params) if self.cache is not None else None
+        record = self.cache.get_json(METADATA_PATH, params) if self.cache is not None and not fresh else None
         if record is not None:
             self.stats.count("cache_hits")
         else:
@@ -224,6 +228,22 @@ class GsvProvider:
         if record["status"] in _NO_PANO:
             raise FetchError("zero_results", f"no pano within {self.radius_m} m of {params['location']}")
         return record
+
+    def newer_capture(self, tile_id: str, viewpoints: list[Viewpoint], after: str) -> str:
+        """The newest pano date after `after` at the tile's sample locations, or '': one uncached metadata call
+        (free of charge, rate-limited) per sample location. A location the service cannot answer is logged and
+        not judged."""
+        places: dict[str, Viewpoint] = {}
+        for vp in viewpoints:
+            places.setdefault(vp.sample_id, vp)
+        dates = []
+        for vp in places.values():
+            try:
+                dates.append(str(self.metadata(vp, fresh=True).get("date", "")))
+            except FetchError as exc:
+                if exc.reason != "zero_results":
+                    log.warning("tile %s: no imagery date for %s (%s)", tile_id, vp.sample_id, exc)
+        return max((d for d in dates if d > after), default="")
 
     def _cached_bytes(self, path: str, params: dict[str, str]) -> bytes | None:
         if self.cache is None:
