@@ -4,7 +4,7 @@
 #   prefect deploy --all
 #   prefect worker start --pool spotter
 # No machine's paths live here: the build step below reads them from the environment of `prefect deploy`
-# (SPOTTER_CATALOG; optional SPOTTER_BUNDLE_OUT, SPOTTER_BUNDLE_KEY, SPOTTER_DASK_ADDRESS), and the worker runs
+# (SPOTTER_CATALOG; optional SPOTTER_BUNDLE_OUT, SPOTTER_DASK_ADDRESS), and the worker runs
 # the flows from the folder `prefect deploy` ran in (Prefect's default pull step when this file declares none).
 # `python -m spotter.flows.serve` serves deployments of other names (serve-refresh, serve-bundle): no collision.
 name: spotter
@@ -37,7 +37,7 @@ deployments:
 
   - name: weekly-bundle
     entrypoint: flows/bundle.py:ship_bundle
-    description: Pack the whole catalog area into a bundle for devices (signed with SPOTTER_BUNDLE_KEY when set).
+    description: Export the whole catalog area into a bundle for devices (signed by the catalog's TUF repository).
     schedules:
       - cron: "0 4 * * 1"
         timezone: UTC
@@ -48,7 +48,6 @@ deployments:
       catalog_dir: "{{ env.catalog }}"
       out: "{{ env.bundle_out }}"
       bbox: "-180,-80,180,84"
-      sign_key: "{{ env.bundle_key }}"
     tags: [spotter, bundle]
     work_pool:
       name: spotter

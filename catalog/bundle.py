@@ -1,36 +1,29 @@
-"""Write device bundles from a catalog: select tiles by area (and since a version), pack, sign, replace.
+"""Write offline bundles: the tiles of an area (optionally only those changed since a catalog version) with the
+catalog's TUF metadata, exported into one zip that `spotter.tiles.bundle.BundleSource` verifies.
 
-The format is read by `spotter.tiles.bundle.BundleSource`; the manifest lists every member's sha256 and size,
-and the ed25519 signature (when a key is given) covers the exact manifest bytes.
+A bundle is signed by the repository itself: it carries the published metadata byte for byte (every root
+version, timestamp, the snapshot it names and the target roles that snapshot lists) and the target files, so the
+device verifies it with the same keys, versions and hashes as `spotter sync`. A catalog that is not a TUF
+repository yet (`spotter keys init`) has nothing to sign bundles with: writing one is refused.
 """
 
 from __future__ import annotations
 
-import io
-import json
 import zipfile
 from pathlib import Path
 from typing import Any
 
 import shapely
+from tuf.api.metadata import Metadata, TargetFile
 
-from spotter.catalog.folder import Catalog, utc_now
-from spotter.catalog.geoparquet import records_to_table
+from spotter.catalog.folder import Catalog
 from spotter.catalog.lock import file_lock
 from spotter.catalog.records import TileRecord
-from spotter.catalog.signing import load_private_key
+from spotter.catalog.tuf_repo import require_repository, tuf_dir
 from spotter.errors import InputError
-from spotter.fileio import atomic_path, sha256_bytes, sha256_file
+from spotter.fileio import atomic_path, sha256_file
 from spotter.geo import Projector, TileKey
-from spotter.tiles.bundle import (
-    BUNDLE_FORMAT,
-    BUNDLE_FORMAT_VERSION,
-    MANIFEST,
-    SIGNATURE,
-    codebook_member,
-    tile_member,
-)
-from spotter.tiles.layout import CATALOG_PARQUET
+from spotter.tiles.bundle import METADATA_PREFIX, TIMESTAMP, codebook_member
 
 
 def select_bbox(records: list[TileRecord], bbox: tuple[float, float, float, float]) -> list[TileRecord]:
@@ -52,82 +45,73 @@ def select_around(records: list[TileRecord], lat: float, lon: float, radius_m: f
     return out
 
 
-def _backends(cat: Catalog, regions: set[str]) -> dict[str, list[str]]:
-    local, glob = set(), set()
-    for name in regions:
-        cfg = cat.info()["regions"].get(name, {}).get("config", {})
-        local.add(cfg.get("features", {}).get("backend", ""))
-        glob.add(cfg.get("global_desc", {}).get("backend", ""))
-    return {"local": sorted(local - {""}), "global": sorted(glob - {""})}
+def write_bundle(cat: Catalog, records: list[TileRecord], out: Path, since: int | None = None) -> dict[str, Any]:
+    """Pack `records` (filtered to those published after `since`) and the repository's metadata into the bundle
+    `out`; returns {snapshot_version, catalog_version, since_version, tiles, codebooks}.
 
-
-def write_bundle(
-    cat: Catalog,
-    records: list[TileRecord],
-    out: Path,
-    since: int | None = None,
-    sign_key: Path | None = None,
-) -> dict[str, Any]:
-    """Pack `records` (filtered to those published after `since`) into the bundle `out`; returns the manifest.
-
-    Holds the catalog lock while packing, so no publish changes a tile between its checksum and its copy;
-    the records are re-read under the lock (a tile republished since the selection goes in at its latest).
+    Holds the catalog lock while packing, so no publish changes a tile or the metadata between the checks and
+    the copy; the records are re-read under the lock (a tile republished since the selection goes in at its
+    latest).
     """
+    require_repository(cat.root)
     with file_lock(cat.lock_path):
         current = {r.tile_id: r for r in cat.records()}
         records = [current[r.tile_id] for r in records if r.tile_id in current]
-        return _write_locked(cat, records, Path(out), since, sign_key)
+        return _write_locked(cat, records, Path(out), since)
 
 
-def _write_locked(
-    cat: Catalog, records: list[TileRecord], out: Path, since: int | None, sign_key: Path | None
-) -> dict[str, Any]:
+def _published_metadata(cat: Catalog) -> tuple[dict[str, bytes], dict[str, TargetFile], int]:
+    """The metadata files as served (bundle member name -> bytes), every delegated target by path, and the
+    snapshot version."""
+    tdir = tuf_dir(cat.root)
+    members = {f"{METADATA_PREFIX}{p.name}": p.read_bytes() for p in sorted(tdir.glob("[0-9]*.root.json"))}
+    members[TIMESTAMP] = (tdir / "timestamp.json").read_bytes()
+    snap_version = Metadata.from_bytes(members[TIMESTAMP]).signed.snapshot_meta.version
+    snap_name = f"{snap_version}.snapshot.json"
+    members[METADATA_PREFIX + snap_name] = (tdir / snap_name).read_bytes()
+    targets: dict[str, TargetFile] = {}
+    for role_file, meta in Metadata.from_bytes(members[METADATA_PREFIX + snap_name]).signed.meta.items():
+        name = f"{meta.version}.{role_file}"
+        members[METADATA_PREFIX + name] = (tdir / name).read_bytes()
+        if role_file != "targets.json":
+            targets.update(Metadata.from_bytes(members[METADATA_PREFIX + name]).signed.targets)
+    return members, targets, snap_version
+
+
+def _signed_file(target: TargetFile | None, path: Path, what: str) -> Path:
+    """`path`, after checking that the repository signs exactly its bytes."""
+    if target is None or sha256_file(path) != target.hashes.get("sha256") or path.stat().st_size != target.length:
+        raise InputError(f"{what} in the catalog does not match its signed TUF target; not bundled")
+    return path
+
+
+def _write_locked(cat: Catalog, records: list[TileRecord], out: Path, since: int | None) -> dict[str, Any]:
     if since is not None:
         records = [r for r in records if r.version > since]
     if not records:
         raise InputError("no tiles to bundle in that area" + (f" since version {since}" if since else ""))
-    key = load_private_key(sign_key) if sign_key else None
-    files: dict[str, Path] = {}  # tiles and codebooks are streamed from disk into the zip
+    metadata, targets, snap_version = _published_metadata(cat)
+    tile_targets = {t.custom["tile_id"]: p for p, t in targets.items() if "tile_id" in t.custom}
+    files: dict[str, Path] = {}  # members are named by their target paths, streamed from disk into the zip
     for rec in records:
         path = cat.tile_path(rec.tile_id)
         if sha256_file(path) != rec.sha256:
             raise InputError(f"tile {rec.tile_id} in the catalog does not match its checksum; not bundled")
-        files[tile_member(rec.tile_id)] = path
+        name = tile_targets.get(rec.tile_id, "")
+        files[name] = _signed_file(targets.get(name), path, f"tile {rec.tile_id}")
     codebooks = sorted({r.codebook_id for r in records if r.codebook_id})
     for cb in codebooks:
-        files[codebook_member(cb)] = cat.codebook_path(cb)
-    sink = io.BytesIO()
-    import pyarrow.parquet as pq
-
-    pq.write_table(records_to_table(records), sink)
-    catalog_bytes = sink.getvalue()
-    epsgs = sorted({r.epsg for r in records})
-    manifest = {
-        "format": BUNDLE_FORMAT,
-        "format_version": BUNDLE_FORMAT_VERSION,
-        "bundle_version": cat.version,
-        "since_version": since,
-        "created_at": utc_now(),
-        "epsg": epsgs[0] if len(epsgs) == 1 else epsgs,
-        "regions": sorted({r.region for r in records}),
-        "backends": _backends(cat, {r.region for r in records}),
-        "codebook_id": codebooks[0] if len(codebooks) == 1 else codebooks,
-        "schema_versions": sorted({r.schema_version for r in records}),
-        "tiles": {
-            r.tile_id: {"file": tile_member(r.tile_id), "schema_version": r.schema_version, "version": r.version}
-            for r in records
-        },
-        "files": {
-            CATALOG_PARQUET: {"sha256": sha256_bytes(catalog_bytes), "bytes": len(catalog_bytes)},
-            **{n: {"sha256": sha256_file(p), "bytes": p.stat().st_size} for n, p in sorted(files.items())},
-        },
-    }
-    manifest_bytes = json.dumps(manifest, indent=1, sort_keys=True).encode()
+        name = codebook_member(cb)
+        files[name] = _signed_file(targets.get(name), cat.codebook_path(cb), f"codebook {cb}")
     with atomic_path(out) as tmp, zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as zf:
-        zf.writestr(MANIFEST, manifest_bytes)
-        if key is not None:
-            zf.writestr(SIGNATURE, key.sign(manifest_bytes))
-        zf.writestr(CATALOG_PARQUET, catalog_bytes)
+        for name, data in sorted(metadata.items()):
+            zf.writestr(name, data)
         for name, path in sorted(files.items()):
             zf.write(path, name)
-    return manifest
+    return {
+        "snapshot_version": snap_version,
+        "catalog_version": cat.version,
+        "since_version": since,
+        "tiles": sorted(r.tile_id for r in records),
+        "codebooks": codebooks,
+    }

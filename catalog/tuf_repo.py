@@ -263,7 +263,7 @@ def refresh_timestamp(catalog_root: str | Path, now: datetime | None = None) -> 
     """Re-sign timestamp.json for the current snapshot with a fresh expiry (the online timestamp key's job).
     Returns the new timestamp version."""
     root_dir = Path(catalog_root)
-    _require(root_dir)
+    require_repository(root_dir)
     with file_lock(CatalogLayout(root_dir).lock_path):
         tdir = tuf_dir(root_dir)
         snap_version = _read(tdir / "timestamp.json").signed.snapshot_meta.version
@@ -272,7 +272,9 @@ def refresh_timestamp(catalog_root: str | Path, now: datetime | None = None) -> 
         return _read(tdir / "timestamp.json").signed.version
 
 
-def _require(root_dir: Path) -> None:
+def require_repository(root_dir: str | Path) -> None:
+    """A catalog folder that `spotter keys init` made a TUF repository, else a one-line InputError."""
+    root_dir = Path(root_dir)
     CatalogLayout(root_dir).require()
     if not is_initialised(root_dir):
         raise InputError(f"catalog {root_dir} is not a TUF repository yet: run `spotter keys init` first")
@@ -327,7 +329,7 @@ def rotate_key(
     root key itself rotates, by the new one, written to `new_root_key_out`), then every role re-signed.
     Devices follow the chain of roots on their next sync. Returns the new root version."""
     root_dir = Path(catalog_root)
-    _require(root_dir)
+    require_repository(root_dir)
     if role not in ("root", *ONLINE_ROLES):
         raise InputError(f"--role must be one of root, {', '.join(ONLINE_ROLES)}, got '{role}'")
     if (role == "root") != (new_root_key_out is not None):
@@ -386,7 +388,7 @@ def serve_repository(catalog_dir: str | Path, host: str = "127.0.0.1", port: int
     """Serve the catalog's TUF repository over HTTP in a background thread; yields the base URL
     (`http://host:port/`, the real port when `port` is 0). The server stops when the block ends."""
     root_dir = Path(catalog_dir)
-    _require(root_dir)
+    require_repository(root_dir)
 
     def handler(*args: Any, **kwargs: Any) -> _Handler:
         return _Handler(*args, directory=str(root_dir), **kwargs)

@@ -1,4 +1,5 @@
-"""`ship_bundle`: the tiles of a bbox or a radius (optionally only those changed since a version) into one bundle."""
+"""`ship_bundle`: the tiles of a bbox or a radius (optionally only those changed since a version) into one bundle,
+signed by the catalog's TUF repository (`spotter keys init` first)."""
 
 from __future__ import annotations
 
@@ -20,9 +21,8 @@ def pack_bundle(
     around: str | None = None,
     radius_m: float | None = None,
     since: int | None = None,
-    sign_key: str | None = None,
 ) -> dict[str, Any]:
-    """Select and write; returns {out, bundle_version, since_version, tiles, bytes, signed}."""
+    """Select and write; returns {out, snapshot_version, catalog_version, since_version, tiles, codebooks, bytes}."""
     if (bbox is None) == (around is None):
         raise InputError("give exactly one of --bbox or --around (with --radius)")
     if around is not None and radius_m is None:
@@ -33,15 +33,8 @@ def pack_bundle(
     else:
         lat, lon = parse_latlon(around)
         records = select_around(cat.records(), lat, lon, radius_m)
-    manifest = write_bundle(cat, records, Path(out), since=since, sign_key=Path(sign_key) if sign_key else None)
-    return {
-        "out": str(out),
-        "bundle_version": manifest["bundle_version"],
-        "since_version": manifest["since_version"],
-        "tiles": sorted(manifest["tiles"]),
-        "bytes": Path(out).stat().st_size,
-        "signed": sign_key is not None,
-    }
+    written = write_bundle(cat, records, Path(out), since=since)
+    return {"out": str(out), **written, "bytes": Path(out).stat().st_size}
 
 
 ship_bundle = flow(pack_bundle, name="ship-bundle", log_prints=False, persist_result=False)

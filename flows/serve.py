@@ -33,7 +33,6 @@ DEFAULT_BUNDLE_CRON = "0 4 * * 1"  # 04:00 every Monday
 REFRESH_DEPLOYMENT = "serve-refresh"
 BUNDLE_DEPLOYMENT = "serve-bundle"
 BUNDLE_OUT_ENV = "SPOTTER_BUNDLE_OUT"
-BUNDLE_KEY_ENV = "SPOTTER_BUNDLE_KEY"
 DASK_ADDRESS_ENV = "SPOTTER_DASK_ADDRESS"
 
 
@@ -62,11 +61,10 @@ def check_options(
     bundle_out: str | None,
     bundle_bbox: str | None,
     bundle_cron: str,
-    bundle_sign: str | None,
 ) -> None:
     """Refuse what a scheduled run would fail on, before anything is registered (InputError, one line)."""
     from spotter.catalog.folder import Catalog
-    from spotter.catalog.signing import load_private_key
+    from spotter.catalog.tuf_repo import require_repository
     from spotter.geo import parse_bbox
 
     Catalog.open(catalog_dir)
@@ -76,9 +74,8 @@ def check_options(
     if dask_address is None and workers < 1:
         raise InputError(f"--workers must be at least 1, got {workers}")
     if bundle_out is None:
-        for given, option in ((bundle_bbox, "--bundle-bbox"), (bundle_sign, "--bundle-sign")):
-            if given is not None:
-                raise InputError(f"{option} needs --bundle-out")
+        if bundle_bbox is not None:
+            raise InputError("--bundle-bbox needs --bundle-out")
         return
     if bundle_bbox is None:
         raise InputError("--bundle-out needs --bundle-bbox W,S,E,N")
@@ -86,8 +83,7 @@ def check_options(
     _check_cron(bundle_cron, "--bundle-cron")
     if not Path(bundle_out).resolve().parent.is_dir():
         raise InputError(f"--bundle-out folder not found: {Path(bundle_out).parent}")
-    if bundle_sign is not None:
-        load_private_key(Path(bundle_sign))
+    require_repository(catalog_dir)  # bundles are signed by the catalog's TUF repository
 
 
 def deployments(
@@ -99,7 +95,6 @@ def deployments(
     bundle_out: str | None = None,
     bundle_bbox: str | None = None,
     bundle_cron: str = DEFAULT_BUNDLE_CRON,
-    bundle_sign: str | None = None,
 ) -> list[Any]:
     """The checked RunnerDeployments: a cron refresh of `catalog_dir`, plus a cron bundle with `bundle_out`."""
     from spotter.flows.bundle import ship_bundle
@@ -114,7 +109,6 @@ def deployments(
         bundle_out,
         bundle_bbox,
         bundle_cron,
-        bundle_sign,
     )
     catalog = str(Path(catalog_dir).resolve())  # the served process may change its working directory
     out = [
@@ -140,7 +134,6 @@ def deployments(
                     "catalog_dir": catalog,
                     "out": str(Path(bundle_out).resolve()),
                     "bbox": bundle_bbox,
-                    "sign_key": str(Path(bundle_sign).resolve()) if bundle_sign else None,
                 },
                 concurrency_limit=one_at_a_time(),
                 tags=["spotter", "bundle"],
@@ -169,10 +162,10 @@ def serve_until_stopped(deps: list[Any]) -> None:
 def deploy_environment() -> dict[str, str | None]:
     """prefect.yaml's build step: the work-pool deployments' paths, from the environment of `prefect deploy`.
 
-    $SPOTTER_CATALOG (required), $SPOTTER_BUNDLE_OUT (default `bundles/latest.bundle` beside the catalog) and
-    $SPOTTER_BUNDLE_KEY (the bundle signing key; optional, unsigned bundles without it) and $SPOTTER_DASK_ADDRESS
-    (a Dask scheduler; without it each run starts a local cluster on 127.0.0.1). Relative paths are made absolute;
-    a missing $SPOTTER_CATALOG fails the deploy.
+    $SPOTTER_CATALOG (required), $SPOTTER_BUNDLE_OUT (default `bundles/latest.bundle` beside the catalog; the
+    bundle is signed by the catalog's TUF repository) and $SPOTTER_DASK_ADDRESS (a Dask scheduler; without it
+    each run starts a local cluster on 127.0.0.1). Relative paths are made absolute; a missing $SPOTTER_CATALOG
+    fails the deploy.
     """
     from spotter.flows.runtime import CATALOG_ENV
 
@@ -181,11 +174,9 @@ def deploy_environment() -> dict[str, str | None]:
         raise InputError(f"set {CATALOG_ENV} to the catalog folder before `prefect deploy`")
     root = Path(catalog).resolve()
     out = os.environ.get(BUNDLE_OUT_ENV) or str(root.parent / "bundles" / "latest.bundle")
-    key = os.environ.get(BUNDLE_KEY_ENV)
     return {
         "catalog": str(root),
         "bundle_out": str(Path(out).resolve()),
-        "bundle_key": str(Path(key).resolve()) if key else None,
         "dask_address": os.environ.get(DASK_ADDRESS_ENV) or None,
     }
 
@@ -204,10 +195,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--max-age", type=float, default=30.0, help="Rebuild tiles older than this many days.")
     parser.add_argument("--workers", type=int, default=2, help="Local Dask workers per run.")
     parser.add_argument("--dask-address", default=None, help="An existing Dask scheduler instead.")
-    parser.add_argument("--bundle-out", default=None, help="Also write this bundle on --bundle-cron.")
+    parser.add_argument(
+        "--bundle-out",
+        default=None,
+        help="Also write this bundle on --bundle-cron (the catalog's TUF repository signs it).",
+    )
     parser.add_argument("--bundle-bbox", default=None, help="W,S,E,N of the bundle (needed with --bundle-out).")
     parser.add_argument("--bundle-cron", default=DEFAULT_BUNDLE_CRON, help="Bundle schedule (cron, UTC).")
-    parser.add_argument("--bundle-sign", default=None, help="ed25519 private key (PEM) to sign the bundle with.")
     args = parser.parse_args(argv)
     try:
         deps = deployments(
@@ -219,7 +213,6 @@ def main(argv: list[str] | None = None) -> None:
             args.bundle_out,
             args.bundle_bbox,
             args.bundle_cron,
-            args.bundle_sign,
         )
     except InputError as exc:
         parser.exit(2, f"spotter: error: {exc}\n")

@@ -1,10 +1,11 @@
 # Prefect server (+ Postgres), a Dask scheduler and workers, a one-shot `prefect deploy`, a Prefect worker and a
 # MinIO S3-compatible store (docs/operations.md, "Beyond one machine"). From the repository root:
-#   export POSTGRES_PASSWORD=... MINIO_ROOT_PASSWORD=... SPOTTER_GSV_KEY=... SPOTTER_BUNDLE_KEY_FILE=./bundle_key.pem
+#   export POSTGRES_PASSWORD=... MINIO_ROOT_PASSWORD=... SPOTTER_GSV_KEY=...
 #   docker compose -f infra/docker-compose.yml up -d --build --scale dask-worker=4
 # Prefect UI: http://localhost:4200   Dask dashboard: http://localhost:8787   MinIO console: http://localhost:9001
-# (published on 127.0.0.1 only). Secrets come from the environment / an .env file and the bundle signing key
-# from a compose secret (mounted at /run/secrets/bundle_key), never from this file.
+# (published on 127.0.0.1 only). Secrets come from the environment / an .env file, never from this file. Bundles
+# and `spotter serve` are signed by the catalog's TUF repository: run `spotter keys init` once on the catalog
+# (docs/devices.md); its online keys stay in /data/catalog/.tuf-keys, the root key offline, outside the stack.
 name: spotter
 
 x-spotter-env: &spotter-env
@@ -17,12 +18,7 @@ x-spotter-env: &spotter-env
   SPOTTER_GSV_KEY: ${SPOTTER_GSV_KEY:-}
   SPOTTER_CATALOG: /data/catalog
   SPOTTER_BUNDLE_OUT: /data/bundles/latest.bundle
-  SPOTTER_BUNDLE_KEY: /run/secrets/bundle_key
   SPOTTER_DASK_ADDRESS: tcp://dask-scheduler:8786
-
-secrets:
-  bundle_key:
-    file: ${SPOTTER_BUNDLE_KEY_FILE:?set SPOTTER_BUNDLE_KEY_FILE to the ed25519 bundle signing key (PEM)}
 
 services:
   postgres:
@@ -96,7 +92,6 @@ services:
     command: prefect worker start --pool spotter --type process
     environment: *spotter-env
     volumes: [spotter-data:/data]
-    secrets: [bundle_key]
     restart: unless-stopped
     depends_on:
       prefect-server: {condition: service_healthy}

@@ -1,25 +1,28 @@
-"""Bundles: area/delta selection, reading members without unpacking, and every refusal before loading."""
+"""Bundles: area/delta selection, TUF export and verification, reading members without unpacking, and every
+refusal (tampered, rolled back, wrong root, expired, unsigned member) before anything is loaded."""
 
 from __future__ import annotations
 
 import json
 import zipfile
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from tuf.api.metadata import Metadata
 
+from spotter.catalog import tuf_repo
 from spotter.catalog.bundle import select_around, select_bbox, write_bundle
 from spotter.catalog.folder import Catalog, StagedTile
 from spotter.catalog.records import record_for_tile
-from spotter.catalog.signing import generate_keypair
 from spotter.errors import InputError
+from spotter.fileio import file_lock
 from spotter.geo import Projector, TileKey
-from spotter.tiles.bundle import BundleSource
-from spotter.tiles.schema import VIEWPOINT_FIELDS, TileData, TileGraph
+from spotter.tiles.bundle import BundleSource, BundleTrust
+from spotter.tiles.schema import SCHEMA_VERSION, VIEWPOINT_FIELDS, TileData, TileGraph
 from spotter.tiles.store import write_tile
 
 EPSG = 32631
@@ -68,10 +71,24 @@ def cat(tmp_path) -> Catalog:
     return c
 
 
+def init_repo(cat: Catalog, where: Path) -> Path:
+    """Make `cat` a TUF repository (root key kept in `where`, outside the catalog); returns its root.json."""
+    where.mkdir(parents=True, exist_ok=True)
+    return tuf_repo.init_repository(cat.root, where / "root.pem")
+
+
+def signed_path(cat: Catalog, tile_id: str) -> str:
+    """The TUF target path the catalog's newest region role signs the tile under (its member name in a bundle)."""
+    tdir = cat.root / "tuf"
+    newest = max(tdir.glob("*.region-r.json"), key=lambda p: int(p.name.split(".")[0]))
+    targets = Metadata.from_file(str(newest)).signed.targets
+    return next(path for path, t in targets.items() if t.custom.get("tile_id") == tile_id)
+
+
 @pytest.fixture
-def keys(tmp_path) -> tuple[Path, Path]:
-    generate_keypair(tmp_path / "k.pem", tmp_path / "k.pub")
-    return tmp_path / "k.pem", tmp_path / "k.pub"
+def root_json(cat, tmp_path) -> Path:
+    """The catalog made a TUF repository; the root.json a device is provisioned with."""
+    return init_repo(cat, tmp_path / "offline")
 
 
 def centre_of(tid: str) -> tuple[float, float]:
@@ -101,18 +118,28 @@ def test_selection_by_radius_and_bbox(cat):
     assert [r.tile_id for r in select_bbox(cat.records(), box)] == [TIDS[3]]
 
 
-def test_radius_bundle_loads_without_unpacking(cat, tmp_path, keys):
+def test_radius_bundle_exports_the_tuf_metadata_and_loads_without_unpacking(cat, root_json, tmp_path):
     lat, lon = centre_of(TIDS[0])
     out = tmp_path / "out" / "area.bundle"
-    manifest = write_bundle(cat, select_around(cat.records(), lat, lon, 60), out, sign_key=keys[0])
-    assert manifest["bundle_version"] == 1 and manifest["epsg"] == EPSG and manifest["codebook_id"] == "cbA"
-    assert manifest["backends"] == {"local": ["xfeat"], "global": ["vlad"]}
+    written = write_bundle(cat, select_around(cat.records(), lat, lon, 60), out)
+    assert written == {
+        "snapshot_version": 1,
+        "catalog_version": 1,
+        "since_version": None,
+        "tiles": TIDS[:3],
+        "codebooks": ["cbA"],
+    }
     with zipfile.ZipFile(out) as zf:
         infos = {i.filename: i for i in zf.infolist()}
+        # the metadata exactly as the repository serves it
+        for name in ("1.root.json", "timestamp.json", "1.snapshot.json", "1.targets.json", "1.region-r.json"):
+            assert zf.read(f"tuf/{name}") == (cat.root / "tuf" / name).read_bytes()
     assert all(i.compress_type == zipfile.ZIP_STORED for i in infos.values())
-    assert sorted(n for n in infos if n.startswith("tiles/")) == [f"tiles/{t}.zarr.zip" for t in TIDS[:3]]
+    assert sorted(n for n in infos if not n.startswith("tuf/")) == ["codebooks/cbA.npz"] + sorted(
+        signed_path(cat, t) for t in TIDS[:3]
+    )
     before = sorted(p for p in tmp_path.rglob("*"))
-    with BundleSource(out, public_key=keys[1], require_signature=True, min_bundle_version=1) as src:
+    with BundleSource(out, BundleTrust(root=root_json)) as src:
         assert src.tile_ids() == TIDS[:3] and src.version == 1
         tile = src.read_tile(TIDS[1])
         assert np.array_equal(tile.kp_xyz, make_tile(TIDS[1]).kp_xyz)
@@ -123,11 +150,29 @@ def test_radius_bundle_loads_without_unpacking(cat, tmp_path, keys):
     assert sorted(p for p in tmp_path.rglob("*")) == before  # nothing unpacked to disk
 
 
-def test_delta_bundle_holds_only_changed_tiles(cat, tmp_path):
+def test_bundles_need_a_tuf_repository_and_a_trusted_root(cat, tmp_path):
+    with pytest.raises(InputError) as err:
+        write_bundle(cat, cat.records(), tmp_path / "b.bundle")
+    assert str(err.value) == f"catalog {cat.root} is not a TUF repository yet: run `spotter keys init` first"
+    assert not (tmp_path / "b.bundle").exists()
+    init_repo(cat, tmp_path / "offline")
+    write_bundle(cat, cat.records(), tmp_path / "b.bundle")
+    with pytest.raises(InputError) as err:
+        BundleSource(tmp_path / "b.bundle")
+    assert str(err.value) == (
+        "bundle b.bundle: no trusted root: pass --root ROOT_JSON (the catalog's tuf/root.json, handed to the "
+        "device out of band)"
+    )
+    with pytest.raises(InputError) as err:
+        BundleSource(tmp_path / "b.bundle", BundleTrust(root=tmp_path / "none.json"))
+    assert str(err.value) == f"root metadata not found: {tmp_path / 'none.json'}"
+
+
+def test_delta_bundle_holds_only_changed_tiles_and_verifies_the_same_way(cat, root_json, tmp_path):
     v2 = publish(cat, [TIDS[2]], seed=5)
-    manifest = write_bundle(cat, cat.records(), tmp_path / "delta.bundle", since=1)
-    assert v2 == 2 and manifest["since_version"] == 1 and list(manifest["tiles"]) == [TIDS[2]]
-    src = BundleSource(tmp_path / "delta.bundle")
+    written = write_bundle(cat, cat.records(), tmp_path / "delta.bundle", since=1)
+    assert v2 == 2 and written["since_version"] == 1 and written["tiles"] == [TIDS[2]]
+    src = BundleSource(tmp_path / "delta.bundle", BundleTrust(root=root_json))
     assert src.tile_ids() == [TIDS[2]] and src.version == 2
     assert np.array_equal(src.read_tile(TIDS[2]).kp_xy, make_tile(TIDS[2], 5).kp_xy)
     with pytest.raises(InputError, match="no tiles to bundle in that area since version 2"):
@@ -135,91 +180,131 @@ def test_delta_bundle_holds_only_changed_tiles(cat, tmp_path):
 
 
 @pytest.fixture
-def bundle(cat, tmp_path, keys) -> Path:
+def bundle(cat, root_json, tmp_path) -> Path:
     out = tmp_path / "b.bundle"
-    write_bundle(cat, cat.records(), out, sign_key=keys[0])
+    write_bundle(cat, cat.records(), out)
     return out
 
 
-def test_refuses_path_traversal_before_writing(bundle, tmp_path):
+def refusal(bundle: Path, trust: BundleTrust) -> str:
+    with pytest.raises(InputError) as err:
+        BundleSource(bundle, trust)
+    assert "\n" not in str(err.value)
+    return str(err.value)
+
+
+def test_refuses_path_traversal_before_writing(bundle, root_json, tmp_path):
+    trust = BundleTrust(root=root_json)
     bad = rezip(bundle, tmp_path / "bad.bundle", add={"../evil.txt": b"x"})
-    with pytest.raises(InputError, match="unsafe member path '../evil.txt' refused"):
-        BundleSource(bad)
+    assert refusal(bad, trust) == "bundle bad.bundle: unsafe member path '../evil.txt' refused"
     assert not (tmp_path.parent / "evil.txt").exists()
     for name in ("/abs.txt", "tiles/../../x", "c:\\win.txt"):
-        with pytest.raises(InputError, match="unsafe member path"):
-            BundleSource(rezip(bundle, tmp_path / "bad2.bundle", add={name: b"x"}))
+        assert "unsafe member path" in refusal(rezip(bundle, tmp_path / "bad2.bundle", add={name: b"x"}), trust)
 
 
-def test_refuses_checksum_mismatch(bundle, tmp_path):
-    member = f"tiles/{TIDS[1]}.zarr.zip"
+def test_refuses_a_tampered_target(cat, bundle, root_json, tmp_path):
+    member = signed_path(cat, TIDS[1])
     with zipfile.ZipFile(bundle) as zf:
         data = bytearray(zf.read(member))
     data[len(data) // 2] ^= 0xFF
     bad = rezip(bundle, tmp_path / "bad.bundle", replace={member: bytes(data)})
-    with pytest.raises(InputError, match=f"bad.bundle: checksum mismatch for {member}"):
-        BundleSource(bad)
+    assert refusal(bad, BundleTrust(root=root_json)).startswith(
+        "bundle bad.bundle refused: length or hash mismatch (tampered): "
+    )
 
 
-def test_refuses_extra_member(bundle, tmp_path):
+def test_refuses_a_member_the_repository_does_not_sign(bundle, root_json, tmp_path):
+    trust = BundleTrust(root=root_json)
     bad = rezip(bundle, tmp_path / "bad.bundle", add={"tiles/x.zarr.zip": b"x"})
-    with pytest.raises(InputError, match="members and manifest differ: tiles/x.zarr.zip"):
-        BundleSource(bad)
+    assert refusal(bad, trust) == "bundle bad.bundle refused: not signed by the repository: tiles/x.zarr.zip"
+    bad = rezip(bundle, tmp_path / "bad2.bundle", add={"tuf/evil.json": b"{}"})
+    assert refusal(bad, trust) == "bundle bad2.bundle refused: not signed by the repository: tuf/evil.json"
 
 
-def test_refuses_truncated_file(bundle, tmp_path):
+def test_refuses_truncated_file(bundle, root_json, tmp_path):
     data = bundle.read_bytes()
     for cut in (len(data) // 2, len(data) - 10):
         bad = tmp_path / "cut.bundle"
         bad.write_bytes(data[:cut])
-        with pytest.raises(InputError, match="bundle cut.bundle.*truncated"):
-            BundleSource(bad)
+        assert "truncated" in refusal(bad, BundleTrust(root=root_json))
 
 
-def _with_manifest(bundle: Path, dst: Path, change) -> Path:
+def _edit_metadata(bundle: Path, dst: Path, name: str, change) -> Path:
     with zipfile.ZipFile(bundle) as zf:
-        manifest = json.loads(zf.read("manifest.json"))
-    change(manifest)
-    return rezip(bundle, dst, replace={"manifest.json": json.dumps(manifest).encode()})
+        doc = json.loads(zf.read(name))
+    change(doc)
+    return rezip(bundle, dst, replace={name: json.dumps(doc).encode()})
 
 
-def test_refuses_unknown_manifest_and_schema_versions(bundle, tmp_path):
-    bad = _with_manifest(bundle, tmp_path / "v.bundle", lambda m: m.update(format_version=99))
-    with pytest.raises(InputError, match="unknown manifest format_version 99 \\(this reader supports 1\\)"):
-        BundleSource(bad)
-    bad = _with_manifest(bundle, tmp_path / "s.bundle", lambda m: m["tiles"][TIDS[0]].update(schema_version=7))
-    with pytest.raises(InputError, match=f"tile {TIDS[0]} has unknown schema_version 7"):
-        BundleSource(bad)
+def test_refuses_metadata_edited_after_signing_and_a_wrong_root(cat, bundle, root_json, tmp_path):
+    trust = BundleTrust(root=root_json)
+    bad = _edit_metadata(bundle, tmp_path / "e.bundle", "tuf/timestamp.json", lambda d: d["signed"].update(version=9))
+    assert refusal(bad, trust) == (
+        "bundle e.bundle refused: not signed by the trusted keys: timestamp was signed by 0/1 keys"
+    )
+    bad = _edit_metadata(bundle, tmp_path / "s.bundle", "tuf/1.snapshot.json", lambda d: d["signed"].update(x=1))
+    assert refusal(bad, trust).startswith("bundle s.bundle refused: length or hash mismatch (tampered): ")
+    other = Catalog.create(tmp_path / "other")
+    other_root = init_repo(other, tmp_path / "other-offline")
+    assert refusal(bundle, BundleTrust(root=other_root)) == (
+        "bundle b.bundle refused: not signed by the trusted keys: timestamp was signed by 0/1 keys"
+    )
 
 
-def test_refuses_bad_or_missing_signature(bundle, tmp_path, keys):
-    BundleSource(bundle, public_key=keys[1], require_signature=True)
-    # manifest edited after signing (bundle_version raised to dodge the rollback check)
-    forged = _with_manifest(bundle, tmp_path / "f.bundle", lambda m: m.update(bundle_version=99))
-    with pytest.raises(InputError, match="f.bundle: bad signature"):
-        BundleSource(forged, public_key=keys[1], require_signature=True)
-    generate_keypair(tmp_path / "o.pem", tmp_path / "o.pub")
-    with pytest.raises(InputError, match="b.bundle: bad signature"):
-        BundleSource(bundle, public_key=tmp_path / "o.pub")
-    with zipfile.ZipFile(bundle) as zin, zipfile.ZipFile(tmp_path / "u.bundle", "w") as zout:
-        for name in zin.namelist():
-            if name != "manifest.sig":
-                zout.writestr(name, zin.read(name))
-    with pytest.raises(InputError, match="u.bundle: not signed \\(no manifest.sig\\)"):
-        BundleSource(tmp_path / "u.bundle", public_key=keys[1], require_signature=True)
-    with pytest.raises(InputError, match="bundle signature required but no public key was given"):
-        BundleSource(bundle, require_signature=True)
+def test_refuses_unknown_schema_version(cat, root_json, tmp_path):
+    records = json.loads(cat.records_json_path.read_text())
+    records["tiles"][TIDS[0]]["schema_version"] = 7  # a newer writer's tiles, legitimately signed
+    cat.records_json_path.write_text(json.dumps(records))
+    with file_lock(cat.lock_path):
+        tuf_repo.publish_metadata(cat.root)
+    write_bundle(cat, cat.records(), tmp_path / "s.bundle")
+    assert refusal(tmp_path / "s.bundle", BundleTrust(root=root_json)) == (
+        f"bundle s.bundle: tile {TIDS[0]} has unknown schema_version 7 (this reader supports {SCHEMA_VERSION})"
+    )
 
 
-def test_refuses_rollback(cat, bundle, tmp_path, keys):
-    assert BundleSource(bundle, public_key=keys[1], min_bundle_version=1).version == 1
-    with pytest.raises(InputError, match="version 1 is older than the installed 2 \\(rollback refused\\)"):
-        BundleSource(bundle, public_key=keys[1], require_signature=True, min_bundle_version=2)
+def test_refuses_rollback_against_the_versions_the_device_has_seen(cat, bundle, root_json, tmp_path):
+    trusted = tmp_path / "device-trust"
+    assert BundleSource(bundle, BundleTrust(root_json, trusted)).version == 1
+    publish(cat, TIDS[:1], seed=3)
+    write_bundle(cat, cat.records(), tmp_path / "v2.bundle")
+    assert BundleSource(tmp_path / "v2.bundle", BundleTrust(trusted_dir=trusted)).version == 2  # remembered
+    assert refusal(bundle, BundleTrust(root_json, trusted)) == (
+        "bundle b.bundle refused: rollback: timestamp v1 is older than the v2 this device has seen"
+    )
+    assert BundleSource(bundle, BundleTrust(root=root_json)).version == 1  # without a memory of versions
+
+
+def test_devices_follow_a_key_rotation_and_refuse_the_revoked_key(cat, bundle, root_json, tmp_path):
+    trusted = tmp_path / "device-trust"
+    BundleSource(bundle, BundleTrust(root_json, trusted))
+    assert tuf_repo.rotate_key(cat.root, "timestamp", tmp_path / "offline" / "root.pem") == 2
+    write_bundle(cat, cat.records(), tmp_path / "r2.bundle")
+    assert BundleSource(tmp_path / "r2.bundle", BundleTrust(trusted_dir=trusted)).version == 2
+    assert json.loads((trusted / "root.json").read_text())["signed"]["version"] == 2
+    # an old bundle's timestamp is signed by the revoked key (its snapshot version is not older: no rollback)
+    old = _edit_metadata(bundle, tmp_path / "old.bundle", "tuf/timestamp.json", lambda d: None)
+    assert refusal(old, BundleTrust(trusted_dir=trusted)) == (
+        "bundle old.bundle refused: not signed by the trusted keys: timestamp was signed by 0/1 keys"
+    )
+
+
+def test_expired_targets_are_refused_an_expired_timestamp_is_not(cat, root_json, tmp_path):
+    with file_lock(cat.lock_path):  # signed long ago: targets (a year) and timestamp (a day) expired since
+        tuf_repo.publish_metadata(cat.root, now=datetime.now(UTC) - timedelta(days=400), force=True)
+    write_bundle(cat, cat.records(), tmp_path / "x.bundle")
+    assert refusal(tmp_path / "x.bundle", BundleTrust(root=root_json)).startswith(
+        "bundle x.bundle refused: expired metadata: targets v2 expired "
+    )
+    with file_lock(cat.lock_path):  # only the timestamp expired: an offline bundle has no freshness to check
+        tuf_repo.publish_metadata(cat.root, now=datetime.now(UTC) - timedelta(days=2), force=True)
+    write_bundle(cat, cat.records(), tmp_path / "t.bundle")
+    assert BundleSource(tmp_path / "t.bundle", BundleTrust(root=root_json)).tile_ids() == sorted(TIDS)
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.data())
-def test_fuzzed_bundle_is_refused_or_verified(bundle, data):
+def test_fuzzed_bundle_is_refused_or_verified(bundle, root_json, data):
     raw = bytearray(bundle.read_bytes())
     for _ in range(data.draw(st.integers(1, 4))):
         pos = data.draw(st.integers(0, len(raw) - 1))
@@ -227,7 +312,7 @@ def test_fuzzed_bundle_is_refused_or_verified(bundle, data):
     fuzzed = bundle.with_name("fuzz.bundle")
     fuzzed.write_bytes(bytes(raw))
     try:
-        src = BundleSource(fuzzed)
+        src = BundleSource(fuzzed, BundleTrust(root=root_json))
     except InputError:
         return
     for tid in src.tile_ids():  # whatever passed verification loads

@@ -223,33 +223,28 @@ def test_stale_after_a_region_config_change(built, tmp_path, run_cli):
 
 @pytest.mark.slow
 def test_bundle_cli_radius_and_delta_load_in_bundlesource(built, tmp_path, run_cli):
-    from spotter.catalog.signing import generate_keypair
-    from spotter.tiles.bundle import BundleSource
+    from spotter.catalog.tuf_repo import is_initialised
+    from spotter.tiles.bundle import BundleSource, BundleTrust
 
     root = Path(built[0])
     cat = Catalog.open(root)
     first = cat.records()[0]
     e0, n0, e1, n1 = TileKey.parse(first.tile_id).bounds
     lat, lon = Projector(first.epsg).to_latlon((e0 + e1) / 2, (n0 + n1) / 2)
-    generate_keypair(tmp_path / "k.pem", tmp_path / "k.pub")
-    res = run_cli(
-        "bundle",
-        "--catalog",
-        root,
-        "--around",
-        f"{lat},{lon}",
-        "--radius",
-        "10",
-        "--sign",
-        tmp_path / "k.pem",
-        "--out",
-        tmp_path / "a.bundle",
-    )
+    args = ("bundle", "--catalog", root, "--around", f"{lat},{lon}", "--radius", "10", "--out", tmp_path / "a.bundle")
+    if not is_initialised(root):
+        res = run_cli(*args)
+        assert res.code == 2 and res.err == (
+            f"spotter: error: catalog {root} is not a TUF repository yet: run `spotter keys init` first\n"
+        )
+        assert run_cli("keys", "init", "--catalog", root, "--root-key-out", tmp_path / "root.pem").code == 0
+    res = run_cli(*args)
     assert res.code == 0, res.err
     assert json.loads(res.out)["tiles"] == [first.tile_id]
-    with BundleSource(tmp_path / "a.bundle", public_key=tmp_path / "k.pub", require_signature=True) as src:
+    trust = BundleTrust(root=root / "tuf" / "root.json")
+    with BundleSource(tmp_path / "a.bundle", trust) as src:
         tile = src.read_tile(first.tile_id)
-        assert tile.n_viewpoints == first.n_viewpoints and src.version == cat.version
+        assert tile.n_viewpoints == first.n_viewpoints and src.version == json.loads(res.out)["snapshot_version"]
         assert src.codebook_bytes(first.codebook_id) == cat.codebook_path(first.codebook_id).read_bytes()
     latest = max(cat.records(), key=lambda r: r.version)
     res = run_cli(
@@ -264,7 +259,7 @@ def test_bundle_cli_radius_and_delta_load_in_bundlesource(built, tmp_path, run_c
         tmp_path / "d.bundle",
     )
     assert res.code == 0 and json.loads(res.out)["tiles"] == [latest.tile_id]
-    assert BundleSource(tmp_path / "d.bundle").tile_ids() == [latest.tile_id]
+    assert BundleSource(tmp_path / "d.bundle", trust).tile_ids() == [latest.tile_id]
 
 
 def test_region_spec_rejects_bad_input(tmp_path):

@@ -45,7 +45,7 @@ def _deploy_outputs(monkeypatch, tmp_path) -> dict:
     from spotter.flows.serve import deploy_environment
 
     monkeypatch.setenv("SPOTTER_CATALOG", str(tmp_path / "cat"))
-    for var in ("SPOTTER_BUNDLE_OUT", "SPOTTER_BUNDLE_KEY", "SPOTTER_DASK_ADDRESS"):
+    for var in ("SPOTTER_BUNDLE_OUT", "SPOTTER_DASK_ADDRESS"):
         monkeypatch.delenv(var, raising=False)
     return {step_id(s): deploy_environment() for s in PREFECT_YAML["build"]}
 
@@ -65,7 +65,6 @@ def test_prefect_yaml_entrypoints_parameters_and_pools(monkeypatch, tmp_path):
     assert outputs["env"] == {
         "catalog": str((tmp_path / "cat").resolve()),
         "bundle_out": str((tmp_path / "bundles" / "latest.bundle").resolve()),
-        "bundle_key": None,
         "dask_address": None,
     }
     names = []
@@ -102,9 +101,11 @@ def test_prefect_yaml_carries_no_machine_paths_and_limits_refreshes():
 
 def test_served_deployments_never_collide_with_prefect_yaml(tmp_path):
     from spotter.catalog.folder import Catalog
+    from spotter.catalog.tuf_repo import init_repository
     from spotter.flows.serve import deployments
 
     Catalog.create(tmp_path / "cat")
+    init_repository(tmp_path / "cat", tmp_path / "root.pem")  # the repository signs the bundles
     served = deployments(str(tmp_path / "cat"), bundle_out=str(tmp_path / "b.bundle"), bundle_bbox="0,0,1,1")
     pool = {(_flow(d["entrypoint"]).name, d["name"]) for d in PREFECT_YAML["deployments"]}
     assert {(d.flow_name, d.name) for d in served} == {
@@ -185,9 +186,9 @@ def test_compose_services_pool_secret_health_and_order():
                 assert "healthcheck" in services[dep], f"{name} waits for {dep}, which has no health check"
         if name != "prefect-deploy":
             assert service.get("restart") == "unless-stopped", name
-    # the signing key is a compose secret, mounted where SPOTTER_BUNDLE_KEY points
-    assert "bundle_key" in COMPOSE["secrets"] and services["prefect-worker"]["secrets"] == ["bundle_key"]
-    assert env["SPOTTER_BUNDLE_KEY"] == "/run/secrets/bundle_key"
+    # bundles are signed by the catalog's TUF repository (its online keys on the data volume): no signing-key secret
+    assert "secrets" not in COMPOSE and not any("secrets" in service for service in services.values())
+    assert not any("KEY" in var and "BUNDLE" in var for var in env)
     # the catalog and bundles live on the shared volume that every process writing tiles mounts
     assert env[CATALOG_ENV].startswith("/data/") and env["SPOTTER_BUNDLE_OUT"].startswith("/data/")
     for name in ("dask-worker", "prefect-worker"):

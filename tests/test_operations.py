@@ -17,6 +17,7 @@ import pytest
 
 from spotter.catalog.folder import Catalog
 from spotter.catalog.geoparquet import write_records
+from spotter.catalog.tuf_repo import init_repository
 from spotter.errors import InputError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -43,6 +44,7 @@ def test_served_deployments_carry_checked_options(tmp_path):
     from spotter.flows.serve import deployments
 
     Catalog.create(tmp_path / "cat")
+    init_repository(tmp_path / "cat", tmp_path / "root.pem")  # the repository signs the bundles
     deps = deployments(
         str(tmp_path / "cat"),
         refresh_cron="15 2 * * *",
@@ -63,7 +65,6 @@ def test_served_deployments_carry_checked_options(tmp_path):
         "catalog_dir": root,
         "out": str((tmp_path / "b.bundle").resolve()),
         "bbox": "2.1,41.3,2.2,41.4",
-        "sign_key": None,
     }
     for dep in deps:
         assert dep.concurrency_limit == 1
@@ -71,21 +72,13 @@ def test_served_deployments_carry_checked_options(tmp_path):
 
 
 def test_serve_refuses_bad_options_at_start(tmp_path, capsys):
-    from spotter.catalog.signing import generate_keypair
-
     cat = tmp_path / "cat"
     Catalog.create(cat)
-    (tmp_path / "not-a-key.pem").write_text("hello")
-    generate_keypair(str(tmp_path / "k.pem"), str(tmp_path / "k.pub"))  # str paths, as the docs show
-
-    def signed_bundle(key):
-        return ["--catalog", cat, "--bundle-out", tmp_path / "b", "--bundle-bbox", "0,0,1,1", "--bundle-sign", key]
-
+    bundle = ["--bundle-out", tmp_path / "b.bundle", "--bundle-bbox", "0,0,1,1"]
     cases = [
         (["--catalog", tmp_path / "none"], f"catalog folder not found (no catalog.json): {tmp_path / 'none'}"),
         (["--catalog", cat, "--bundle-out", tmp_path / "b.bundle"], "--bundle-out needs --bundle-bbox W,S,E,N"),
         (["--catalog", cat, "--bundle-bbox", "0,0,1,1"], "--bundle-bbox needs --bundle-out"),
-        (["--catalog", cat, "--bundle-sign", tmp_path / "k.pem"], "--bundle-sign needs --bundle-out"),
         (["--catalog", cat, "--cron", "every night"], "--cron 'every night' is not a valid cron expression"),
         (["--catalog", cat, "--max-age", "-1"], "--max-age must be at least 0 days, got -1"),
         (["--catalog", cat, "--workers", "0"], "--workers must be at least 1, got 0"),
@@ -93,19 +86,21 @@ def test_serve_refuses_bad_options_at_start(tmp_path, capsys):
             ["--catalog", cat, "--bundle-out", tmp_path / "no" / "b.bundle", "--bundle-bbox", "0,0,1,1"],
             f"--bundle-out folder not found: {tmp_path / 'no'}",
         ),
-        (signed_bundle(tmp_path / "x"), f"signing key not found: {tmp_path / 'x'}"),
+        (
+            ["--catalog", cat, *bundle],
+            f"catalog {cat} is not a TUF repository yet: run `spotter keys init` first",
+        ),
         (["--catalog"], "argument --catalog: expected one argument"),
+        (
+            ["--catalog", cat, "--bundle-sign", tmp_path / "k.pem"],
+            "unrecognized arguments: --bundle-sign " + str(tmp_path / "k.pem"),
+        ),
     ]
     for args, message in cases:
         with pytest.raises(SystemExit) as exc:
             serve_main(*args)
         err = capsys.readouterr().err
         assert (exc.value.code, err) == (2, f"spotter: error: {message}\n"), args
-    with pytest.raises(SystemExit):
-        serve_main(*signed_bundle(tmp_path / "not-a-key.pem"))
-    assert capsys.readouterr().err.startswith(
-        f"spotter: error: signing key {tmp_path / 'not-a-key.pem'} is not an unencrypted PEM"
-    )
 
 
 def test_one_refresh_per_catalog(tmp_path):
@@ -149,7 +144,7 @@ def test_deployment_paths_come_from_the_environment(tmp_path, monkeypatch):
     from spotter.flows.runtime import catalog_from_env
     from spotter.flows.serve import deploy_environment
 
-    for var in ("SPOTTER_CATALOG", "SPOTTER_BUNDLE_OUT", "SPOTTER_BUNDLE_KEY", "SPOTTER_DASK_ADDRESS"):
+    for var in ("SPOTTER_CATALOG", "SPOTTER_BUNDLE_OUT", "SPOTTER_DASK_ADDRESS"):
         monkeypatch.delenv(var, raising=False)
     with pytest.raises(InputError) as exc:
         deploy_environment()
@@ -160,13 +155,11 @@ def test_deployment_paths_come_from_the_environment(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("SPOTTER_CATALOG", "cat")
     monkeypatch.setenv("SPOTTER_BUNDLE_OUT", "out/x.bundle")
-    monkeypatch.setenv("SPOTTER_BUNDLE_KEY", "k.pem")
     monkeypatch.setenv("SPOTTER_DASK_ADDRESS", "tcp://10.0.0.1:8786")
     root = tmp_path.resolve()
     assert deploy_environment() == {
         "catalog": str(root / "cat"),
         "bundle_out": str(root / "out" / "x.bundle"),
-        "bundle_key": str(root / "k.pem"),
         "dask_address": "tcp://10.0.0.1:8786",
     }
     assert catalog_from_env(None) == "cat" and catalog_from_env("other") == "other"

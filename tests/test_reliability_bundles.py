@@ -4,6 +4,7 @@ tile and sequence inputs only ever raise InputError (never another exception, ne
 from __future__ import annotations
 
 import json
+import shutil
 import signal
 import time
 import zipfile
@@ -15,15 +16,14 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from test_bundle import TIDS, make_tile, publish, rezip
+from test_bundle import TIDS, init_repo, make_tile, publish, rezip, signed_path
 
 from spotter.catalog.bundle import write_bundle
 from spotter.catalog.folder import Catalog
-from spotter.catalog.signing import generate_keypair
 from spotter.errors import InputError
 from spotter.localize.sequence import read_sequence
 from spotter.localize.tilestore import TileStore
-from spotter.tiles.bundle import BundleSource
+from spotter.tiles.bundle import BundleSource, BundleTrust
 from spotter.tiles.store import read_tile, read_tile_header, write_tile
 
 FUZZ = settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -52,15 +52,25 @@ def no_hang(seconds: int = 20):
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory) -> dict[str, Path]:
-    """A signed bundle of four tiles, its public key, and one tile file."""
+    """A bundle of four tiles from a TUF repository, the repository's root.json, another repository's, the
+    signed path of TIDS[2], and one tile file."""
     root = tmp_path_factory.mktemp("bundles")
     cat = Catalog.create(root / "cat")
     np.savez(cat.codebooks_dir / "cbA.npz", centers=np.eye(4, dtype=np.float32))
     publish(cat, TIDS)
-    generate_keypair(root / "k.pem", root / "k.pub")
-    write_bundle(cat, cat.records(), root / "b.bundle", sign_key=root / "k.pem")
+    root_json = init_repo(cat, root / "offline")
+    write_bundle(cat, cat.records(), root / "b.bundle")
+    other_root = init_repo(Catalog.create(root / "other"), root / "other-offline")
     write_tile(make_tile(TIDS[0]), root / "one.zarr.zip")
-    return {"root": root, "bundle": root / "b.bundle", "pub": root / "k.pub", "tile": root / "one.zarr.zip"}
+    return {
+        "root": root,
+        "bundle": root / "b.bundle",
+        "root_json": root_json,
+        "other_root": other_root,
+        "member2": signed_path(cat, TIDS[2]),
+        "member1": signed_path(cat, TIDS[1]),
+        "tile": root / "one.zarr.zip",
+    }
 
 
 def _sequence(folder: Path) -> Path:
@@ -78,13 +88,17 @@ def _files(root: Path) -> list[Path]:
 @pytest.mark.parametrize(
     ("name", "tamper", "message"),
     [
-        ("traversal", lambda b, d: rezip(b, d, add={"../../evil.txt": b"x"}), "unsafe member path '../../evil.txt'"),
-        ("absolute", lambda b, d: rezip(b, d, add={"/etc/evil": b"x"}), "unsafe member path '/etc/evil'"),
-        ("truncated", lambda b, d: d.write_bytes(b.read_bytes()[:-200]) and d, "truncated"),
         (
-            "checksum",
-            lambda b, d: rezip(b, d, replace={f"tiles/{TIDS[2]}.zarr.zip": b"PK\x05\x06" + b"\x00" * 18}),
-            f"checksum mismatch for tiles/{TIDS[2]}.zarr.zip",
+            "traversal",
+            lambda w, d: rezip(w["bundle"], d, add={"../../evil.txt": b"x"}),
+            "unsafe member path '../../evil.txt'",
+        ),
+        ("absolute", lambda w, d: rezip(w["bundle"], d, add={"/etc/evil": b"x"}), "unsafe member path '/etc/evil'"),
+        ("truncated", lambda w, d: d.write_bytes(w["bundle"].read_bytes()[:-200]) and d, "truncated"),
+        (
+            "tampered",
+            lambda w, d: rezip(w["bundle"], d, replace={w["member2"]: b"PK\x05\x06" + b"\x00" * 18}),
+            "tampered.bundle refused: length or hash mismatch (tampered): ",
         ),
     ],
 )
@@ -92,44 +106,52 @@ def test_tampered_bundle_is_refused_by_localize_before_anything_is_written(
     world, tmp_path, run_cli, name, tamper, message
 ):
     bad = tmp_path / f"{name}.bundle"
-    tamper(world["bundle"], bad)
+    tamper(world, bad)
     seq = _sequence(tmp_path / "seq")
     before = _files(tmp_path)
-    res = run_cli("localize", "--db", bad, "--sequence", seq, "--mode", "free", "--out", tmp_path / "out" / "t.csv")
+    out = tmp_path / "out" / "t.csv"
+    res = run_cli(
+        "localize", "--db", bad, "--root", world["root_json"], "--sequence", seq, "--mode", "free", "--out", out
+    )
     assert res.code == 2 and res.err.count("\n") == 1 and message in res.err, res.err
     assert _files(tmp_path) == before  # no trajectory, no folder, nothing extracted beside the bundle
     assert not (tmp_path.parent / "evil.txt").exists() and not Path("/etc/evil").exists()
 
 
 def test_refused_bundle_never_reaches_the_tile_store(world, tmp_path, monkeypatch):
-    """Verification runs in BundleSource's constructor: a tile with a bad checksum is never read_tile'd."""
+    """Verification runs in BundleSource's constructor: a tile with a bad hash is never read_tile'd."""
     loads = []
     monkeypatch.setattr("spotter.tiles.store.read_tile", lambda *a, **k: loads.append(a) or None)
-    member = f"tiles/{TIDS[1]}.zarr.zip"
+    member = world["member1"]
     with zipfile.ZipFile(world["bundle"]) as zf:
         data = bytearray(zf.read(member))
     data[100] ^= 0x01
     bad = rezip(world["bundle"], tmp_path / "bit.bundle", replace={member: bytes(data)})
-    with pytest.raises(InputError, match=f"bit.bundle: checksum mismatch for {member}"):
-        TileStore(BundleSource(bad, public_key=world["pub"], require_signature=True))
+    with pytest.raises(InputError, match="bit.bundle refused: length or hash mismatch \\(tampered\\)"):
+        TileStore(BundleSource(bad, BundleTrust(root=world["root_json"])))
     assert loads == []
 
 
-def test_unsigned_and_rolled_back_bundles_are_refused_when_signing_is_required(world, tmp_path):
-    with zipfile.ZipFile(world["bundle"]) as zin, zipfile.ZipFile(tmp_path / "u.bundle", "w") as zout:
-        for n in zin.namelist():
-            if n != "manifest.sig":
-                zout.writestr(n, zin.read(n))
-    with pytest.raises(InputError, match=r"u.bundle: not signed \(no manifest.sig\)"):
-        BundleSource(tmp_path / "u.bundle", public_key=world["pub"], require_signature=True)
-    with pytest.raises(InputError, match=r"version 1 is older than the installed 5 \(rollback refused\)"):
-        BundleSource(world["bundle"], public_key=world["pub"], require_signature=True, min_bundle_version=5)
+def test_rolled_back_and_wrong_root_bundles_are_refused(world, tmp_path):
+    trusted = tmp_path / "trusted"
+    trusted.mkdir()
+    ts = json.loads(zipfile.ZipFile(world["bundle"]).read("tuf/timestamp.json"))
+    ts["signed"]["version"] = 5  # the device has seen timestamp v5
+    (trusted / "timestamp.json").write_text(json.dumps(ts))
+    shutil.copyfile(world["root_json"], trusted / "root.json")
+    with pytest.raises(InputError) as err:
+        BundleSource(world["bundle"], BundleTrust(trusted_dir=trusted))
+    assert str(err.value) == "bundle b.bundle refused: rollback: timestamp v1 is older than the v5 this device has seen"
+    with pytest.raises(InputError) as err:
+        BundleSource(world["bundle"], BundleTrust(root=world["other_root"]))
+    assert str(err.value) == "bundle b.bundle refused: not signed by the trusted keys: timestamp was signed by 0/1 keys"
 
 
 @FUZZ
 @given(st.data())
 def test_fuzzed_signed_bundle_never_verifies_with_changed_bytes(world, data):
-    """With signing required, any byte change is refused (or changes nothing that is read) — never a crash."""
+    """Verified against the trusted root, any byte change is refused (or changes nothing that is read) — never a
+    crash."""
     raw = bytearray(world["bundle"].read_bytes())
     pos = data.draw(st.integers(0, len(raw) - 1))
     raw[pos] = (raw[pos] + data.draw(st.integers(1, 255))) % 256
@@ -137,7 +159,7 @@ def test_fuzzed_signed_bundle_never_verifies_with_changed_bytes(world, data):
     fuzzed.write_bytes(bytes(raw))
     with no_hang():
         try:
-            src = BundleSource(fuzzed, public_key=world["pub"], require_signature=True)
+            src = BundleSource(fuzzed, BundleTrust(root=world["root_json"]))
         except InputError:
             return
         for tid in src.tile_ids():  # a change outside every member (zip padding, timestamps) is harmless
@@ -214,23 +236,25 @@ def test_fuzzed_sequence_only_raises_input_error(tmp_path_factory, header, rows,
     assert seq.frames and all(b.t > a.t for a, b in zip(seq.frames, seq.frames[1:], strict=False))
 
 
-def test_localize_with_public_key_loads_only_bundles_signed_by_it(world, tmp_path, run_cli):
+def test_localize_loads_only_bundles_its_trusted_root_verifies(world, tmp_path, run_cli):
     seq = _sequence(tmp_path / "seq")
     out = tmp_path / "out.csv"
-    unsigned = tmp_path / "unsigned.bundle"
-    with zipfile.ZipFile(world["bundle"]) as zin, zipfile.ZipFile(unsigned, "w") as zout:
-        for n in zin.namelist():
-            if n != "manifest.sig":
-                zout.writestr(n, zin.read(n))
-    generate_keypair(tmp_path / "other.pem", tmp_path / "other.pub")
-    base = ("localize", "--sequence", seq, "--mode", "free", "--out", out, "--public-key")
-    res = run_cli(*base, world["pub"], "--db", unsigned)
-    assert res.code == 2 and "unsigned.bundle: not signed (no manifest.sig)" in res.err, res.err
-    res = run_cli(*base, tmp_path / "other.pub", "--db", world["bundle"])
-    assert res.code == 2 and "signature" in res.err and res.err.count("\n") == 1, res.err
-    res = run_cli(*base, tmp_path / "missing.pub", "--db", world["bundle"])
-    assert res.code == 2 and "public key file not found" in res.err, res.err
+    base = ("localize", "--sequence", seq, "--mode", "free", "--out", out)
+    res = run_cli(*base, "--db", world["bundle"])
+    assert res.code == 2 and res.err == (
+        "spotter: error: bundle b.bundle: no trusted root: pass --root ROOT_JSON (the catalog's tuf/root.json, "
+        "handed to the device out of band)\n"
+    )
+    res = run_cli(*base, "--db", world["bundle"], "--root", world["other_root"])
+    assert res.code == 2 and "not signed by the trusted keys" in res.err and res.err.count("\n") == 1, res.err
+    res = run_cli(*base, "--db", world["bundle"], "--root", tmp_path / "missing.json")
+    assert res.code == 2 and res.err == f"spotter: error: root metadata not found: {tmp_path / 'missing.json'}\n"
+    res = run_cli(*base, "--db", world["root"] / "cat", "--root", world["root_json"])
+    assert res.code == 2 and "--root and --trusted verify bundles" in res.err, res.err
     assert not out.exists()
-    # the right key verifies: loading goes on past the bundle checks to this fixture's stand-in codebook
-    res = run_cli(*base, world["pub"], "--db", world["bundle"])
-    assert "unsupported VLAD codebook format" in res.err and "signature" not in res.err, res.err
+    # the right root verifies: loading goes on past the bundle checks to this fixture's stand-in codebook, and
+    # the verified metadata is remembered in --trusted
+    trusted = tmp_path / "trusted"
+    res = run_cli(*base, "--db", world["bundle"], "--root", world["root_json"], "--trusted", trusted)
+    assert "unsupported VLAD codebook format" in res.err and "refused" not in res.err, res.err
+    assert sorted(p.name for p in trusted.iterdir()) == ["root.json", "snapshot.json", "timestamp.json"]

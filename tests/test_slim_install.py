@@ -70,9 +70,9 @@ def data(tmp_path_factory) -> dict[str, Path]:
     seq = sorted(p.parent for p in seqs.glob("*/frames.csv"))[0]
     first = read_ground_truth(seq / "gt.csv")[0]
     catalog = Catalog.open(cat)
+    root_json = init_repository(cat, root / "offline-root.pem")  # the repository signs the bundle too
     bundle = root / "area.bundle"
     write_bundle(catalog, select_around(catalog.records(), first.lat, first.lon, 300.0), bundle)
-    root_json = init_repository(cat, root / "offline-root.pem")
     return {"catalog": cat, "seq": seq, "bundle": bundle, "root_json": root_json, "start": f"{first.lat},{first.lon}"}
 
 
@@ -105,8 +105,14 @@ def test_slim_install_syncs_and_localizes_from_a_catalog_a_bundle_and_a_device_s
             cwd=tmp_path,
         )
     assert res.stdout.startswith("synced to snapshot 1: ")
-    for name, db in (("catalog", data["catalog"]), ("bundle", data["bundle"]), ("device", device)):
+    bundle_trust = ("--root", data["root_json"], "--trusted", tmp_path / "bundle-trust")
+    for name, db, trust in (
+        ("catalog", data["catalog"], ()),
+        ("bundle", data["bundle"], bundle_trust),
+        ("device", device, ()),
+    ):
         out = tmp_path / f"{name}.csv"
-        _run(spotter, "localize", "--db", db, "--sequence", data["seq"], "--mode", "gps", "--out", out, cwd=tmp_path)
+        args = ("--db", db, *trust, "--sequence", data["seq"], "--mode", "gps", "--out", out)
+        _run(spotter, "localize", *args, cwd=tmp_path)
         frames, localized = _localized(out)
         assert frames == 30 and localized > 0, (name, frames, localized)

@@ -138,10 +138,10 @@ def bundle(
     around: str = typer.Option(None, help="LAT,LON centre (with --radius)."),
     radius: float = typer.Option(None, help="Radius in metres around --around."),
     since: int = typer.Option(None, help="Only tiles changed since this catalog version (delta bundle)."),
-    sign: Path = typer.Option(None, help="ed25519 private key (PEM) to sign the bundle."),
     out: Path = typer.Option(..., help="Bundle file to write."),
 ) -> None:
-    """Pack the tiles of an area into one signed bundle file for devices."""
+    """Export the tiles of an area with the catalog's TUF metadata into one bundle file for devices (the catalog
+    must be a TUF repository: `spotter keys init`)."""
     from spotter.flows.bundle import pack_bundle
 
-    print_summary(pack_bundle(str(catalog), str(out), bbox, around, radius, since, str(sign) if sign else None))
+    print_summary(pack_bundle(str(catalog), str(out), bbox, around, radius, since))

@@ -2,7 +2,9 @@
 
 Each step calls the library functions its `spotter` command calls and prints what that command prints,
 headed by the command line a user would type: simulated city -> database build (Prefect flow on Dask) ->
-device bundle -> query sequence -> localization with and without GPS -> evaluation.
+query sequence -> the catalog's TUF repository (key ceremony, served on loopback) -> a device store synced
+around the sequence's start, and a verified offline bundle -> localization with GPS (from the bundle) and
+without (from the device store) -> evaluation.
 """
 
 from __future__ import annotations
@@ -10,10 +12,14 @@ from __future__ import annotations
 import csv
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
 from spotter.errors import InputError
+
+if TYPE_CHECKING:
+    from spotter.tiles.bundle import BundleTrust
 
 CITY_LAYOUT, CITY_SEED, SEQUENCE_SEED = "eixample", 0, 1
 BUNDLE_RADIUS_M = 400.0
@@ -68,17 +74,47 @@ def _render_sequence(city: Path, seqs: Path, seconds: float) -> Path:
     return sorted(p for p in seqs.iterdir() if p.is_dir())[0]
 
 
-def _bundle(cat: Path, around: str, key: Path, out: Path) -> None:
+def _init_repository(cat: Path, root_key: Path) -> Path:
+    """The key ceremony: the root key goes to the demo workdir, outside the catalog (docs/devices.md)."""
+    from spotter.catalog.tuf_repo import init_repository, is_initialised, tuf_dir
+
+    _step("make the catalog a TUF repository", ["keys", "init", "--catalog", str(cat), "--root-key-out", str(root_key)])
+    if is_initialised(cat):
+        print(f"{cat} is already a TUF repository (root key {root_key})")
+        return tuf_dir(cat) / "root.json"
+    root_key.parent.mkdir(parents=True, exist_ok=True)
+    root_json = init_repository(cat, root_key)
+    print(f"root key written to {root_key} (keep it offline); provision devices with {root_json}")
+    return root_json
+
+
+def _serve_and_sync(cat: Path, around: str, device: Path, root_json: Path) -> None:
+    from spotter.catalog.tuf_repo import serve_repository
+    from spotter.geo import parse_latlon
+    from spotter.tiles.sync import sync_around
+
+    with serve_repository(cat) as url:
+        port = url.rstrip("/").rsplit(":", 1)[1]
+        _step("serve the repository (in the background)", ["serve", "--catalog", str(cat), "--port", port])
+        args = ["--repo", url, "--around", around, "--radius", f"{BUNDLE_RADIUS_M:g}", "--dir", str(device)]
+        _step("sync the device store around the start", ["sync", *args, "--root", str(root_json)])
+        lat, lon = parse_latlon(around)
+        print(sync_around(url, lat, lon, BUNDLE_RADIUS_M, device, root=root_json).summary())
+
+
+def _bundle(cat: Path, around: str, out: Path) -> None:
     from spotter.cli.build import print_summary
     from spotter.flows.bundle import pack_bundle
 
-    args = ["--catalog", str(cat), "--around", around, "--radius", f"{BUNDLE_RADIUS_M:g}", "--sign", str(key)]
-    _step("pack a signed device bundle", ["bundle", *args, "--out", str(out)])
-    print_summary(pack_bundle(str(cat), str(out), None, around, BUNDLE_RADIUS_M, None, str(key)))
+    args = ["--catalog", str(cat), "--around", around, "--radius", f"{BUNDLE_RADIUS_M:g}"]
+    _step("export an offline bundle (signed by the repository)", ["bundle", *args, "--out", str(out)])
+    print_summary(pack_bundle(str(cat), str(out), None, around, BUNDLE_RADIUS_M, None))
 
 
-def _localize_and_score(db: Path, seq: Path, mode: str, res: Path, start: str | None, pub: Path | None) -> dict:
-    """Localize the sequence against `db` (GPS-free from `start`, a bundle checked against `pub`) and score it."""
+def _localize_and_score(
+    db: Path, seq: Path, mode: str, res: Path, start: str | None, trust: BundleTrust | None
+) -> dict:
+    """Localize the sequence against `db` (GPS-free from `start`; a bundle verified against `trust`) and score it."""
     from spotter.cli.localize import localize_to_files, score_files
     from spotter.config import SpotterConfig
     from spotter.geo import parse_latlon
@@ -86,9 +122,9 @@ def _localize_and_score(db: Path, seq: Path, mode: str, res: Path, start: str | 
     pred, gt, plot = res / f"{mode}.csv", seq / "gt.csv", res / f"{mode}.png"
     args = ["--db", str(db), "--sequence", str(seq), "--mode", mode, "--out", str(pred)]
     args += ["--start", start] if start is not None else []
-    args += ["--public-key", str(pub)] if pub is not None else []
+    args += ["--root", str(trust.root), "--trusted", str(trust.trusted_dir)] if trust is not None else []
     _step(f"localize ({mode})", ["localize", *args])
-    localize_to_files(db, seq, mode, pred, SpotterConfig.load(None), parse_latlon(start) if start else None, pub)
+    localize_to_files(db, seq, mode, pred, SpotterConfig.load(None), parse_latlon(start) if start else None, trust)
     _step(f"evaluate ({mode})", ["evaluate", "--pred", str(pred), "--gt", str(gt), "--plot", str(plot), "--json"])
     return score_files(pred, gt, plot).to_dict()
 
@@ -97,25 +133,24 @@ def demo(
     workdir: Path = typer.Option(Path("demo-out"), help="Folder for the demo's city, database and results."),
     seconds: float = typer.Option(40.0, help="Length of the query sequence in seconds (5 FPS)."),
 ) -> None:
-    """Simulate a city, build its database, localize a query sequence and score it."""
-    from spotter.catalog.signing import generate_keypair
+    """Simulate a city, build its database, ship it to a device over TUF, localize a query sequence, score it."""
+    from spotter.tiles.bundle import BundleTrust
 
     if seconds <= 0:
         raise InputError(f"--seconds must be positive, got {seconds}")
     w = workdir
-    city, cat, seqs, res = w / "city", w / "catalog", w / "sequences", w / "results"
+    city, cat, seqs, res, device = w / "city", w / "catalog", w / "sequences", w / "results", w / "device"
     res.mkdir(parents=True, exist_ok=True)
     _simulate_city(city)
     _build(city, cat)
     seq = _render_sequence(city, seqs, seconds)
     start = _first_position(seq / "gt.csv")
-    key, pub = w / "demo-signing.pem", w / "demo-signing.pub"
-    if not key.is_file():
-        generate_keypair(key, pub)
-    _bundle(cat, start, key, w / "area.bundle")
+    root_json = _init_repository(cat, w / "keys" / "root.pem")
+    _serve_and_sync(cat, start, device, root_json)
+    _bundle(cat, start, w / "area.bundle")
     scores = {
-        "gps": _localize_and_score(cat, seq, "gps", res, None, None),
-        "free": _localize_and_score(w / "area.bundle", seq, "free", res, start, pub),
+        "gps": _localize_and_score(w / "area.bundle", seq, "gps", res, None, BundleTrust(root_json, w / "trusted")),
+        "free": _localize_and_score(device, seq, "free", res, start, None),
     }
     (res / "scores.json").write_text(json.dumps(scores, indent=1))
     typer.secho("\n== results", bold=True)
@@ -126,4 +161,8 @@ def demo(
             f"{NAMES[mode]:<10} {s['frames']:>8} {s['ape_mean']:>8.2f} {s['ape_median']:>8.2f} {s['r3']:>8.2f} "
             f"{s['r5']:>8.2f} {s['r10']:>8.2f} {s['fps']:>8.1f}"
         )
-    print(f"\noutputs in {w}: city/, catalog/, area.bundle, sequences/, results/ (CSV, GeoJSON, TUM, PNG, scores.json)")
+    print(
+        f"\noutputs in {w}: city/, catalog/ (a TUF repository), keys/ (its offline root key), device/ (the synced "
+        "store), area.bundle, trusted/ (the bundle's verified TUF metadata), sequences/, results/ (CSV, GeoJSON, "
+        "TUM, PNG, scores.json)"
+    )

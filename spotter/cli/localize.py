@@ -14,6 +14,7 @@ from spotter.errors import InputError
 if TYPE_CHECKING:
     from spotter.config import SpotterConfig
     from spotter.eval.metrics import Scores
+    from spotter.tiles.bundle import BundleTrust
 
 
 def localize_to_files(
@@ -23,7 +24,7 @@ def localize_to_files(
     out: Path,
     cfg: SpotterConfig,
     start: tuple[float, float] | None = None,
-    public_key: Path | None = None,
+    trust: BundleTrust | None = None,
 ) -> None:
     """Localize a sequence with a live progress bar, write the trajectory files and print what was written
     (`localize` and the demo)."""
@@ -52,7 +53,7 @@ def localize_to_files(
             fps = done[0] / max(time.perf_counter() - t0, 1e-9)
             progress.update(task, advance=1, fps=fps, status=res.status)
 
-        results, epsg = localize_sequence(db, sequence, mode, cfg, start, on_frame, public_key)
+        results, epsg = localize_sequence(db, sequence, mode, cfg, start, on_frame, trust)
     paths = write_all(out, results, epsg)
     ok = sum(r.status == "localized" for r in results)
     wall = time.perf_counter() - t0
@@ -69,21 +70,28 @@ def localize(
     out: Path = typer.Option(..., help="Trajectory CSV to write (GeoJSON and TUM files beside it)."),
     start: str = typer.Option(None, help="LAT,LON of the first frame (GPS-free cold start)."),
     config: Path = typer.Option(None, help="YAML configuration file."),
-    public_key: Path = typer.Option(
-        None, help="ed25519 public key (PEM): the bundle must be signed by it, else nothing is loaded."
+    root: Path = typer.Option(
+        None, help="With a bundle: the repository's root.json (given out of band) it is verified against."
+    ),
+    trusted: Path = typer.Option(
+        None,
+        help="With a bundle: the folder of TUF metadata this device trusts (initialised from --root); a bundle "
+        "older than what it has seen is refused, a newer one is remembered there.",
     ),
 ) -> None:
     """Localize every frame of a sequence against a database."""
     from spotter.config import SpotterConfig
     from spotter.geo import parse_latlon
     from spotter.localize.engine import MODES
+    from spotter.tiles.bundle import BundleTrust
 
     if mode not in MODES:
         raise InputError(f"--mode must be one of {', '.join(MODES)}, got '{mode}'")
     if out.suffix.lower() != ".csv":
         raise InputError(f"--out must be a .csv file, got {out}")
     cfg = SpotterConfig.load(config)
-    localize_to_files(db, sequence, mode, out, cfg, parse_latlon(start) if start else None, public_key)
+    trust = BundleTrust(root, trusted) if root is not None or trusted is not None else None
+    localize_to_files(db, sequence, mode, out, cfg, parse_latlon(start) if start else None, trust)
 
 
 def score_files(pred: Path, gt: Path, plot: Path | None = None) -> Scores:

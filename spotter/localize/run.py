@@ -14,6 +14,7 @@ from spotter.geo import Projector
 from spotter.localize.engine import FrameInput, FrameResult, Localizer
 from spotter.localize.sequence import Sequence, read_sequence
 from spotter.localize.tilestore import TileStore
+from spotter.tiles.bundle import BundleTrust
 from spotter.vision.globaldesc.base import GlobalDescriptor
 
 
@@ -95,14 +96,15 @@ def localize_sequence(
     cfg: SpotterConfig | None = None,
     start: tuple[float, float] | None = None,
     on_frame: Callable[[FrameResult], None] | None = None,
-    public_key: str | Path | None = None,
+    trust: BundleTrust | None = None,
 ) -> tuple[list[FrameResult], int]:
-    """Run the localizer over every frame; returns the per-frame records and the database's EPSG."""
+    """Run the localizer over every frame; returns the per-frame records and the database's EPSG (a bundle is
+    verified against `trust`)."""
     cfg = cfg or SpotterConfig()
     seq = read_sequence(sequence)
     if mode == "gps" and not seq.has_gps:
         raise InputError(f"{Path(sequence) / 'frames.csv'}: mode gps needs gps_lat/gps_lon/gps_sigma, none given")
-    store = TileStore.open(db, cfg.localizer.tile_cache_size, public_key)
+    store = TileStore.open(db, cfg.localizer.tile_cache_size, trust)
     loc = build_localizer(store, seq, mode, cfg, start)
     results = []
     for fin in frame_inputs(seq, store.epsg, loc.K):

@@ -16,22 +16,27 @@ import numpy as np
 
 from spotter.errors import InputError
 from spotter.geo import TileKey
+from spotter.tiles.bundle import BundleTrust
 from spotter.tiles.schema import TileData
 from spotter.tiles.source import TileSource
 from spotter.vision.features.base import Features
 
 
-def open_source(path: str | Path, public_key: str | Path | None = None) -> TileSource:
+def open_source(path: str | Path, trust: BundleTrust | None = None) -> TileSource:
     """A catalog folder or a device store written by `spotter sync` (directories), or a bundle (file), chosen
     by what the path is.
 
-    With `public_key` (an ed25519 PEM file) a bundle must carry a valid signature by that key.
+    A bundle is verified with TUF against `trust` (the repository's root.json and/or the device's trusted
+    metadata folder); without one it is refused.
     """
     path = Path(path)
+    given = trust is not None and (trust.root is not None or trust.trusted_dir is not None)
     if path.is_dir():
         from spotter.tiles.catalogdir import CatalogDirSource
         from spotter.tiles.devicestore import DeviceStoreSource, is_device_store
 
+        if given:
+            raise InputError(f"--root and --trusted verify bundles; {path} is a folder, not a bundle file")
         if is_device_store(path):
             return DeviceStoreSource(path)
 
@@ -39,10 +44,8 @@ def open_source(path: str | Path, public_key: str | Path | None = None) -> TileS
     if path.is_file():
         from spotter.tiles.bundle import BundleSource
 
-        return BundleSource(path, public_key=public_key, require_signature=public_key is not None)
-    if public_key is not None:
-        raise InputError(f"--public-key verifies bundles; {path} is not a bundle file")
-    raise InputError(f"database not found: {path} (expected a catalog folder or a bundle file)")
+        return BundleSource(path, trust)
+    raise InputError(f"database not found: {path} (expected a catalog folder, a device store or a bundle file)")
 
 
 @dataclass
@@ -111,9 +114,9 @@ class TileStore:
         self.loads = 0
 
     @classmethod
-    def open(cls, path: str | Path, cache_size: int = 9, public_key: str | Path | None = None) -> TileStore:
-        """A store over the catalog folder or bundle at `path` (a bundle signed by `public_key` when given)."""
-        return cls(open_source(path, public_key), cache_size)
+    def open(cls, path: str | Path, cache_size: int = 9, trust: BundleTrust | None = None) -> TileStore:
+        """A store over the catalog folder, device store or bundle at `path` (a bundle verified against `trust`)."""
+        return cls(open_source(path, trust), cache_size)
 
     def header(self) -> dict[str, Any]:
         """Attributes of one tile (all tiles of a database share backends and codebook)."""
