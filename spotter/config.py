@@ -130,6 +130,8 @@ class LocalizerConfig:
     gate_margin_m: float = 22.0
     gate_speed_factor: float = 1.5
     tile_cache_size: int = 9
+    # not in the paper: where the query's feature network runs ('auto': onnxruntime where installed, else torch)
+    feature_runtime: str = "auto"
     # not numbered in the paper: verification threshold, what counts as "strongly matched" for the early
     # stop, the neighbour-agreement boost per agreeing candidate, RANSAC confidences, a cold-start pool size
     homography_reproj_px: float = 8.0

@@ -47,7 +47,7 @@ def build_localizer(
     head = store.header()
     backend = str(head.get("feature_backend") or cfg.features.backend)
     fcfg = dataclasses.replace(cfg.features, backend=backend)
-    extractor = extractor_from_config(fcfg)
+    extractor = extractor_from_config(fcfg, runtime=cfg.localizer.feature_runtime)
     matcher = matcher_from_config(fcfg)
     start_en = None
     if start is not None:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from spotter.errors import InputError
 from spotter.registry import Registry
 from spotter.vision.features.base import Features, LocalFeatureExtractor, Matcher, Matches
 
@@ -24,9 +25,21 @@ def get_extractor(name: str, **kwargs: Any) -> LocalFeatureExtractor:
     return EXTRACTORS.get(name, **kwargs)
 
 
-def extractor_from_config(cfg: Any) -> LocalFeatureExtractor:
-    """The extractor a FeatureConfig names; its `weights_path` is passed on only when set."""
-    kwargs = {"weights_path": cfg.weights_path} if getattr(cfg, "weights_path", "") else {}
+# backends whose network can run in onnxruntime (the localizer's `feature_runtime`)
+ONNX_BACKENDS = ("xfeat",)
+
+
+def extractor_from_config(cfg: Any, runtime: str = "torch") -> LocalFeatureExtractor:
+    """The extractor a FeatureConfig names; its `weights_path` is passed on only when set.
+
+    `runtime` ('torch', 'onnx' or 'auto') picks where the network runs for the backends that support onnx;
+    'auto' leaves the others on their own runtime, an explicit 'onnx' for them is refused.
+    """
+    kwargs: dict[str, Any] = {"weights_path": cfg.weights_path} if getattr(cfg, "weights_path", "") else {}
+    if cfg.backend in ONNX_BACKENDS:
+        kwargs["runtime"] = runtime
+    elif runtime == "onnx":
+        raise InputError(f"feature runtime 'onnx' supports {', '.join(ONNX_BACKENDS)}, not '{cfg.backend}'")
     return get_extractor(cfg.backend, **kwargs)
 
 
