@@ -95,5 +95,3 @@ class OnnxNet(torch.nn.Module):
         image = np.ascontiguousarray(x.detach().float().numpy())
         outputs = self._session_for(tuple(x.shape)).run(None, {"image": image})
         return tuple(torch.from_numpy(o) for o in outputs)
-
-
