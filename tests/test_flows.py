@@ -276,6 +276,8 @@ def test_region_spec_rejects_bad_input(tmp_path):
 
 
 def test_cli_bad_input_exits_2(tmp_path, run_cli):
+    from spotter.catalog.tuf_repo import init_repository
+
     res = run_cli("build", "--region", "eixample", "--bbox", "1,2,3", "--catalog", tmp_path / "c")
     assert res.code == 2 and res.err.strip() == "spotter: error: bbox must be W,S,E,N in degrees, got '1,2,3'"
     res = run_cli("refresh", "--catalog", tmp_path / "none")
@@ -286,7 +288,13 @@ def test_cli_bad_input_exits_2(tmp_path, run_cli):
     res = run_cli("bundle", "--catalog", tmp_path / "c", "--around", "41.4,2.15", "--out", tmp_path / "b")
     assert res.code == 2 and res.err.strip() == "spotter: error: --around needs --radius"
     res = run_cli("bundle", "--catalog", tmp_path / "c", "--bbox", "0,0,1,1", "--out", tmp_path / "b")
+    assert res.code == 2 and res.err.strip() == (
+        f"spotter: error: catalog {tmp_path / 'c'} is not a TUF repository yet: run `spotter keys init` first"
+    )
+    init_repository(tmp_path / "c", tmp_path / "root.pem")
+    res = run_cli("bundle", "--catalog", tmp_path / "c", "--bbox", "0,0,1,1", "--out", tmp_path / "b")
     assert res.code == 2 and res.err.strip() == "spotter: error: no tiles to bundle in that area"
+    assert not (tmp_path / "b").exists()
     res = run_cli("refresh", "--catalog", tmp_path / "c", "--workers", "0")
     assert res.code == 2 and res.err.strip() == "spotter: error: --workers must be at least 1, got 0"
 

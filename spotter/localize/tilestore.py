@@ -45,7 +45,7 @@ def open_source(path: str | Path, trust: BundleTrust | None = None) -> TileSourc
         from spotter.tiles.bundle import BundleSource
 
         return BundleSource(path, trust)
-    raise InputError(f"database not found: {path} (expected a catalog folder, a device store or a bundle file)")
+    raise InputError(f"database not found: {path} (expected a catalog folder or a bundle file)")
 
 
 @dataclass
