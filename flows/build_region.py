@@ -19,7 +19,6 @@ from spotter.catalog.geometry import tile_polygon_wkb
 from spotter.catalog.records import TileRecord
 from spotter.config import SpotterConfig
 from spotter.eval.landmarks import filtered_share, summarise_histograms
-from spotter.fileio import sha256_file
 from spotter.flows.progress import BuildProgress, report
 from spotter.region import RegionSpec, load_map, region_viewpoints
 from spotter.tasks.build import build_tile_task, viewpoints_to_params
@@ -29,8 +28,7 @@ from spotter.tasks.codebook import ensure_codebook
 def _is_current(cat: Catalog, rec: TileRecord | None, config_hash: str, codebook_id: str, osm_sha: str) -> bool:
     if rec is None or (rec.config_hash, rec.codebook_id, rec.osm_sha256) != (config_hash, codebook_id, osm_sha):
         return False
-    path = cat.tile_path(rec.tile_id)
-    return path.is_file() and path.stat().st_size == rec.bytes and sha256_file(path) == rec.sha256
+    return cat.object_intact(rec)
 
 
 def release(future: Any) -> None:
@@ -89,7 +87,7 @@ def build_region(
     logger.info("%s: %d tiles to build, %d current", region.name, len(todo), progress.tiles_skipped)
     futures = [
         build_tile_task.submit(
-            t, viewpoints_to_params(groups[t]), region.to_dict(), str(cat.root), cfg.to_dict(), codebook_id
+            t, viewpoints_to_params(groups[t]), region.to_dict(), cat.location, cfg.to_dict(), codebook_id
         )
         for t in todo
     ]

@@ -56,7 +56,7 @@ def refresh_stale(
     started = time.time() - 1.0  # file mtimes have coarse resolution on some filesystems
     try:
         with refresh_lock(cat.root):
-            stale = find_stale_tiles(str(cat.root), max_age_days, config_path, newer_imagery)
+            stale = find_stale_tiles(cat.location, max_age_days, config_path, newer_imagery)
             logger.info("%d stale tiles", len(stale))
             builds: list[dict[str, Any]] = []
             if not stale:
@@ -71,7 +71,7 @@ def refresh_stale(
                         cfg = region_config(entry, config_path)
                         only = sorted(s.tile_id for s in stale if s.region == name)
                         flow_ = build_region.with_options(task_runner=runner)
-                        builds.append(flow_(entry["spec"], str(cat.root), cfg.to_dict(), only))
+                        builds.append(flow_(entry["spec"], cat.location, cfg.to_dict(), only))
             finally:
                 for path in run_staging_files(cat, tiles, started):
                     path.unlink(missing_ok=True)

@@ -44,7 +44,7 @@ def run_build(
             on_start(api.ui_url, cluster.dashboard)
         with progress_listener(on_progress or (lambda p: None)):
             flow = build_region.with_options(task_runner=task_runner(cluster.address, workers))
-            return flow(spec.to_dict(), str(cat.root), cfg.to_dict())
+            return flow(spec.to_dict(), cat.location, cfg.to_dict())
 
 
 SPEC_KEYS = ("name", "region", "osm", "bbox", "imagery")
@@ -83,7 +83,7 @@ def build_on_dask(
     make_region_provider(region, cfg, cat.root / "cache" / "imagery")
     with dask_cluster(workers, dask_address, scratch_dir(cat.root)) as cluster:
         flow_ = build_region.with_options(task_runner=task_runner(cluster.address, workers))
-        return flow_(region.to_dict(), str(cat.root), cfg.to_dict())
+        return flow_(region.to_dict(), cat.location, cfg.to_dict())
 
 
 def run_refresh(
@@ -104,11 +104,11 @@ def run_refresh(
     cat = Catalog.open(catalog_dir)
     config = str(config_path) if config_path else None
     with refresh_lock(cat.root):  # refused here, in one line, when another refresh runs; released below
-        stale = find_stale_tiles(str(cat.root), max_age_days, config, newer_imagery)
+        stale = find_stale_tiles(cat.location, max_age_days, config, newer_imagery)
     if not stale:
         return {"stale": {}, "builds": []}
     with prefect_api() as api, dask_cluster(workers, dask_address, scratch_dir(cat.root)) as cluster:
         if on_start:
             on_start(api.ui_url, cluster.dashboard)
         with progress_listener(on_progress or (lambda p: None)):
-            return refresh_stale(str(cat.root), max_age_days, config, newer_imagery, cluster.address, workers)
+            return refresh_stale(cat.location, max_age_days, config, newer_imagery, cluster.address, workers)

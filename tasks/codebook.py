@@ -81,7 +81,7 @@ def ensure_codebook(
         ).exists():
             return past["id"], history
     sample = viewpoints_to_params(sample_viewpoints(groups, cfg.global_desc.codebook_images))
-    codebook_id = train_codebook_task.submit(sample, region.to_dict(), str(cat.root), cfg.to_dict()).result()
+    codebook_id = train_codebook_task.submit(sample, region.to_dict(), cat.location, cfg.to_dict()).result()
     history.append(
         {
             "id": codebook_id,

@@ -19,6 +19,7 @@ from spotter.errors import InputError
 from spotter.fileio import sha256_file
 from spotter.geo import Projector, TileKey
 from spotter.tiles.catalogdir import CatalogDirSource
+from spotter.tiles.layout import tile_object_relpath
 from spotter.tiles.schema import VIEWPOINT_FIELDS, TileData, TileGraph
 from spotter.tiles.store import write_tile
 
@@ -122,8 +123,10 @@ def test_verify_reports_tampered_and_stray_tiles(tmp_path):
     cat = Catalog.create(tmp_path / "cat")
     cat.publish([stage(cat, make_tile(t)) for t in TIDS[:2]])
     cat.tile_path(TIDS[0]).write_bytes(b"junk")
-    write_tile(make_tile(TIDS[3]), cat.tile_path(TIDS[3]))
-    assert cat.verify() == [f"{TIDS[0]}: checksum mismatch", f"{TIDS[3]}.zarr.zip: not in the catalog"]
+    stray = tmp_path / "stray.zarr.zip"
+    sha = write_tile(make_tile(TIDS[3]), stray)
+    stray.rename(cat.root / tile_object_relpath(TIDS[3], sha))
+    assert cat.verify() == [f"{TIDS[0]}: checksum mismatch", f"{TIDS[3]}.{sha}.zarr.zip: not in the catalog"]
 
 
 def test_open_missing_catalog_is_input_error(tmp_path):
@@ -196,16 +199,33 @@ def test_catalog_dir_source_reads_verified_tiles(tmp_path):
         CatalogDirSource(tmp_path / "none")
 
 
-def test_stac_export_links_every_tile(tmp_path):
+def test_stac_export_validates_offline_with_file_and_projection_fields(tmp_path, run_cli):
+    from spotter.catalog.stac import validate_stac
+
     cat = Catalog.create(tmp_path / "cat")
     cat.publish([stage(cat, make_tile(t)) for t in TIDS])
-    root = cat.stac(tmp_path / "stac")
+    res = run_cli("catalog", "stac", "--catalog", cat.root, "--out", tmp_path / "stac")
+    assert res.code == 0, res.err
+    root = tmp_path / "stac" / "catalog.json"
+    assert validate_stac(root) == 5  # the catalog and its four items, against installed schemas only
     data = json.loads(root.read_text())
-    items = [link["href"] for link in data["links"] if link["rel"] == "item"]
+    items = sorted(link["href"] for link in data["links"] if link["rel"] == "item")
     assert data["type"] == "Catalog" and len(items) == 4
-    item = json.loads((root.parent / items[0]).read_text())
-    assert item["id"] == TIDS[0] and item["properties"]["sha256"] == cat.record(TIDS[0]).sha256
-    assert (root.parent / "items" / item["assets"]["tile"]["href"]).resolve() == cat.tile_path(TIDS[0]).resolve()
+    item_path = root.parent / items[0]
+    item = json.loads(item_path.read_text())
+    rec = cat.record(TIDS[0])
+    asset = item["assets"]["tile"]
+    assert item["id"] == TIDS[0] and asset["file:checksum"] == "1220" + rec.sha256
+    assert asset["file:size"] == rec.bytes and item["properties"]["proj:epsg"] == EPSG
+    assert item["bbox"] == pytest.approx(list(shapely.from_wkb(rec.geometry).bounds))
+    assert item["properties"]["proj:bbox"] == [430000.0, 4590000.0, 430100.0, 4590100.0]
+    assert (item_path.parent / asset["href"]).resolve() == cat.tile_path(TIDS[0]).resolve()
+    asset["file:size"] = "big"  # the file extension's schema wants an integer
+    item_path.write_text(json.dumps(item))
+    import pystac
+
+    with pytest.raises(pystac.STACValidationError):
+        validate_stac(root)
 
 
 def test_catalog_cli_list_show_json(tmp_path, run_cli):

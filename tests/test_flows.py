@@ -46,7 +46,10 @@ def check_catalog_against_disk(cat: Catalog) -> None:
         assert (rec.n_viewpoints, rec.n_keypoints) == (tile.n_viewpoints, len(tile.kp_xy))
         assert rec.config_hash == tile.attrs["config_hash"] == small_config().hash()
         assert rec.codebook_id == tile.attrs["codebook_id"] == cat.info()["regions"]["eixample"]["codebook_id"]
-    assert sorted(p.name for p in cat.tiles_dir.iterdir()) == sorted(f"{r.tile_id}.zarr.zip" for r in cat.records())
+    current = {n for r in cat.records() for n in (f"{r.tile_id}.zarr.zip", f"{r.tile_id}.{r.sha256}.zarr.zip")}
+    names = {p.name for p in cat.tiles_dir.iterdir()}  # each record's object and alias; else superseded objects
+    assert current <= names and names - current == {k.rsplit("/", 1)[-1] for k in cat.garbage()}
+    assert {n.split(".", 1)[0] for n in names - current} <= {r.tile_id for r in cat.records()}
     assert list(cat.staging_dir.glob("*.zarr.zip")) == []
 
 

@@ -16,7 +16,6 @@ from pathlib import Path
 import pytest
 
 from spotter.catalog.folder import Catalog
-from spotter.catalog.geoparquet import write_records
 from spotter.catalog.tuf_repo import init_repository
 from spotter.errors import InputError
 
@@ -271,7 +270,7 @@ def _copy_with_one_old_tile(src: Path, dst: Path) -> tuple[Catalog, str]:
     records = cat.records()
     old = records[0].tile_id
     records[0] = dataclasses.replace(records[0], built_at="2020-01-01T00:00:00+00:00")
-    write_records(records, cat.parquet_path)
+    cat.update_records(records)
     return cat, old
 
 
@@ -411,7 +410,7 @@ def test_served_schedule_overlapping_runs_and_stop(server, tiny, tmp_path):
         records = cat.records()
         victim = records[1].tile_id
         records[1] = dataclasses.replace(records[1], built_at="2020-01-01T00:00:00+00:00")
-        write_records(records, cat.parquet_path)
+        cat.update_records(records)
 
         def log_text() -> str:
             return (tmp_path / "serve.log").read_text()

@@ -53,8 +53,10 @@ def check_consistent(cat: Catalog) -> None:
     from spotter.tiles.store import read_tile
 
     assert cat.verify() == []
-    names = sorted(p.name for p in cat.tiles_dir.iterdir())
-    assert names == sorted(f"{r.tile_id}.zarr.zip" for r in cat.records())
+    names = {p.name for p in cat.tiles_dir.iterdir()}
+    current = {n for r in cat.records() for n in (f"{r.tile_id}.zarr.zip", f"{r.tile_id}.{r.sha256}.zarr.zip")}
+    # besides each record's object and its alias, only objects of publishes that never switched the manifest
+    assert current <= names and names - current == {k.rsplit("/", 1)[-1] for k in cat.garbage()}
     for rec in cat.records():
         assert read_tile(cat.tile_path(rec.tile_id)).n_viewpoints == rec.n_viewpoints
     info = cat.info()
@@ -125,22 +127,38 @@ def _stage(cat: Catalog, tid: str, seed: int) -> StagedTile:
     return StagedTile(path, record_for_tile(tile, sha, path.stat().st_size, "r", "sim"))
 
 
-def test_disk_full_while_publishing_changes_no_published_file(cat, monkeypatch):
-    """ENOSPC while the new catalog.parquet is written: old tiles, records and versions stay as they were."""
+@pytest.mark.parametrize("where", ["tile object", "manifest"])
+def test_disk_full_while_publishing_changes_no_published_file(cat, monkeypatch, where):
+    """ENOSPC while a tile object or the next manifest is written: old tiles, records and versions stay."""
+    from spotter.tiles.objstore import LocalStore
+
     staged = [_stage(cat, TIDS[1], 7), _stage(cat, TIDS[2], 7)]
     before = snapshot(cat.tiles_dir), {r.tile_id: r.sha256 for r in cat.records()}, cat.version
 
     def full(*_a, **_k):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr("spotter.catalog.folder.write_records", full)
+    monkeypatch.setattr(LocalStore, "create_from_file" if where == "tile object" else "create", full)
     with pytest.raises(OSError, match="No space left on device"):
         cat.publish(staged)
-    assert (snapshot(cat.tiles_dir), {r.tile_id: r.sha256 for r in cat.records()}, cat.version) == before
+    after = snapshot(cat.tiles_dir)
+    assert {k: after.get(k) for k in before[0]} == before[0]  # every published file as it was
+    assert ({r.tile_id: r.sha256 for r in cat.records()}, cat.version) == before[1:]
+    uploaded = {f"tiles/{k}" for k in set(after) - set(before[0])}
+    assert (
+        set(cat.garbage())
+        == uploaded
+        == (
+            set()
+            if where == "tile object"
+            else {f"tiles/{s.record.tile_id}.{s.record.sha256}.zarr.zip" for s in staged}
+        )
+    )
     assert cat.verify() == [] and all(s.path.is_file() for s in staged)  # staged files kept for the retry
-    assert [p.name for p in cat.root.iterdir() if p.name.endswith(".tmp")] == []
+    assert [p.name for p in cat.root.rglob("*.tmp")] == []
     monkeypatch.undo()
-    assert cat.publish(staged) == 2 and cat.verify() == []
+    old = {f"tiles/{t}.{sha}.zarr.zip" for t, sha in before[1].items() if t in (TIDS[1], TIDS[2])}
+    assert cat.publish(staged) == 2 and cat.verify() == [] and set(cat.garbage()) == old  # superseded only
     assert cat.record(TIDS[1]).sha256 == staged[0].record.sha256
 
 

@@ -58,13 +58,18 @@ def print_summary(summary: dict) -> None:
     print(json.dumps(summary, indent=1))
 
 
-def build_region(spec: RegionSpec, catalog: Path, cfg: SpotterConfig, workers: int, dask_address: str | None) -> dict:
-    """Check the region, run the build flow with a live progress bar and print its summary (`build` and the demo)."""
+def build_region(
+    spec: RegionSpec, catalog: str | Path, cfg: SpotterConfig, workers: int, dask_address: str | None
+) -> dict:
+    """Check the region, run the build flow with a live progress bar and print its summary (`build` and the demo).
+
+    `catalog` is a folder or an object-store URL (s3://bucket/prefix, gs://, file://)."""
     from spotter.flows.run import run_build
     from spotter.region import region_viewpoints
+    from spotter.tiles.layout import work_dir
 
     # Bad or empty input (unparsable OSM, no roads, no viewpoints) fails here in one line, before any server starts.
-    region_viewpoints(spec, cfg, catalog / "cache" / "imagery")
+    region_viewpoints(spec, cfg, work_dir(str(catalog)) / "cache" / "imagery")
     with _live_progress() as (on_start, on_progress):
         summary = run_build(spec, catalog, cfg, workers, dask_address, on_start, on_progress)
     print_summary(summary)
@@ -76,7 +81,7 @@ def build(
     osm: Path = typer.Option(None, help="A local .osm or .osm.pbf file (instead of --region)."),
     bbox: str = typer.Option(None, help="Restrict to W,S,E,N in degrees."),
     imagery: str = typer.Option("sim", help="sim | gsv | folder:PATH"),
-    catalog: Path = typer.Option(..., help="Catalog folder (tiles + catalog.parquet)."),
+    catalog: str = typer.Option(..., help="Catalog folder or object-store URL (s3://bucket/prefix, gs://, file://)."),
     tile_size: float = typer.Option(None, help="Tile edge in metres (default 250)."),
     features: str = typer.Option(None, help="xfeat | sift | aliked | disk | superpoint"),
     workers: int = typer.Option(2, help="Local Dask worker processes."),
@@ -100,7 +105,7 @@ def build(
 
 
 def refresh(
-    catalog: Path = typer.Option(..., help="Catalog folder."),
+    catalog: str = typer.Option(..., help="Catalog folder or object-store URL."),
     max_age: float = typer.Option(None, help="Rebuild tiles older than this many days."),
     config: Path = typer.Option(None, help="YAML configuration file."),
     workers: int = typer.Option(2, help="Local Dask worker processes."),
@@ -117,7 +122,7 @@ def refresh(
     if dask_address is None and workers < 1:
         raise InputError(f"--workers must be at least 1, got {workers}")
     with refresh_lock(cat.root):  # nothing stale: answered from the catalog, without importing Prefect
-        nothing_stale = not find_stale_tiles(str(cat.root), max_age, str(config) if config else None)
+        nothing_stale = not find_stale_tiles(cat.location, max_age, str(config) if config else None)
     if nothing_stale:
         print_summary({"stale": {}, "builds": []})
         return

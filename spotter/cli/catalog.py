@@ -1,4 +1,4 @@
-"""`spotter catalog list|show|stale`: read the tile catalog."""
+"""`spotter catalog list|show|stale|stac`: read the tile catalog (a folder or an s3://, gs://, file:// URL)."""
 
 from __future__ import annotations
 
@@ -26,23 +26,30 @@ def _print_table(rows: list[dict], columns: tuple[str, ...], title: str) -> None
 
 @app.command("list")
 def list_tiles(
-    catalog: Path = typer.Option(..., help="Catalog folder."),
+    catalog: str = typer.Option(..., help="Catalog folder or URL (s3://bucket/prefix)."),
     json_out: bool = typer.Option(False, "--json", help="Print JSON."),
 ) -> None:
-    """List the published tiles."""
+    """List the published tiles (with --json, each with its lon/lat bbox W,S,E,N)."""
     from spotter.catalog.folder import Catalog
 
     cat = Catalog.open(catalog)
-    rows = [r.summary() for r in cat.records()]
+    rows = [{**r.summary(), "bbox": _bbox(r.geometry)} for r in cat.records()]
     if json_out:
         print(json.dumps({"version": cat.version, "tiles": rows}, indent=1))
     else:
-        _print_table(rows, LIST_COLUMNS, f"{cat.root} (version {cat.version}, {len(rows)} tiles)")
+        _print_table(rows, LIST_COLUMNS, f"{cat.location} (version {cat.version}, {len(rows)} tiles)")
+
+
+def _bbox(geometry: bytes) -> list[float]:
+    """A tile polygon's lon/lat bounds [W, S, E, N]."""
+    import shapely
+
+    return [round(float(v), 7) for v in shapely.from_wkb(geometry).bounds]
 
 
 @app.command("stale")
 def stale(
-    catalog: Path = typer.Option(..., help="Catalog folder."),
+    catalog: str = typer.Option(..., help="Catalog folder or URL."),
     max_age: float = typer.Option(None, help="Tiles older than this many days are stale."),
     config: Path = typer.Option(None, help="YAML configuration the tiles should match."),
     json_out: bool = typer.Option(False, "--json", help="Print JSON."),
@@ -50,7 +57,7 @@ def stale(
     """List the tiles a refresh would rebuild, with the reason."""
     from spotter.catalog.stale import find_stale_tiles
 
-    found = find_stale_tiles(str(catalog), max_age_days=max_age, config_path=str(config) if config else None)
+    found = find_stale_tiles(catalog, max_age_days=max_age, config_path=str(config) if config else None)
     rows = [{"tile_id": s.tile_id, "region": s.region, "reasons": s.reasons} for s in found]
     if json_out:
         print(json.dumps({"stale": rows}, indent=1))
@@ -62,19 +69,36 @@ def stale(
 @app.command("show")
 def show(
     tile: str = typer.Argument(..., help="Tile id."),
-    catalog: Path = typer.Option(..., help="Catalog folder."),
+    catalog: str = typer.Option(..., help="Catalog folder or URL."),
     json_out: bool = typer.Option(False, "--json", help="Print JSON."),
 ) -> None:
-    """Show one tile's catalog record."""
+    """Show one tile's catalog record, with its lon/lat bbox (W,S,E,N) and polygon."""
     import shapely
 
     from spotter.catalog.folder import Catalog
 
     rec = Catalog.open(catalog).record(tile)
-    data = {**rec.summary(), "geometry": shapely.to_wkt(shapely.from_wkb(rec.geometry), rounding_precision=7)}
+    data = {
+        **rec.summary(),
+        "bbox": _bbox(rec.geometry),
+        "geometry": shapely.to_wkt(shapely.from_wkb(rec.geometry), rounding_precision=7),
+    }
     if json_out:
         print(json.dumps(data, indent=1))
     else:
         width = max(len(k) for k in data)
         for key, value in data.items():
             print(f"{key:<{width}}  {value}")
+
+
+@app.command("stac")
+def stac(
+    catalog: str = typer.Option(..., help="Catalog folder or URL."),
+    out: Path = typer.Option(..., help="Folder to write the static STAC catalog to."),
+) -> None:
+    """Export the catalog as static STAC (pystac; file:checksum, file:size, proj:epsg), validated offline."""
+    from spotter.catalog.folder import Catalog
+    from spotter.catalog.stac import validate_stac
+
+    root = Catalog.open(catalog).stac(out)
+    print(json.dumps({"stac": str(root), "validated": validate_stac(root)}, indent=1))
