@@ -373,14 +373,18 @@ class Catalog(CatalogLayout):
                 removed += 1
         return removed
 
-    def prune_objects(self) -> list[str]:
-        """Delete the tile objects no kept manifest names (superseded tiles, uploads of crashed publishes), so
+    def prune_objects(self, older_than_s: float = 3600.0) -> list[str]:
+        """Delete the tile objects no kept manifest names (superseded tiles, uploads of crashed publishes) and
+        older than `older_than_s` (a publish in flight uploads its objects before its manifest names them), so
         a reader of any kept manifest still finds its tiles; returns the deleted keys."""
+        cutoff = time.time() - older_than_s
         keep = set()
         for key in self.store.list(MANIFESTS_DIR):
             manifest = self._json(key) or {"tiles": {}}
             keep |= {tile_object_relpath(t, r["sha256"]) for t, r in manifest["tiles"].items()}
-        gone = [k for k in _objects(self.store.list(TILES_DIR)) if k not in keep]
+        gone = [
+            k for k in _objects(self.store.list(TILES_DIR)) if k not in keep and (self.store.modified(k) or 0) < cutoff
+        ]
         for key in gone:
             self.store.delete(key)
         return gone

@@ -54,6 +54,10 @@ class Store(Protocol):
         """The object's size in bytes, or None if there is none."""
         ...
 
+    def modified(self, key: str) -> float | None:
+        """When the object was last written (POSIX seconds), or None if there is none."""
+        ...
+
     def list(self, prefix: str) -> list[str]:
         """Keys under the folder `prefix` (no trailing slash), sorted."""
         ...
@@ -113,6 +117,12 @@ class LocalStore:
         except FileNotFoundError:
             return None
 
+    def modified(self, key: str) -> float | None:
+        try:
+            return self._path(key).stat().st_mtime
+        except FileNotFoundError:
+            return None
+
     def list(self, prefix: str) -> list[str]:
         folder = self._path(prefix)
         if not folder.is_dir():
@@ -168,6 +178,12 @@ class ObjectStore:
     def size(self, key: str) -> int | None:
         try:
             return int(self._ob.head(self._store, key)["size"])
+        except FileNotFoundError:
+            return None
+
+    def modified(self, key: str) -> float | None:
+        try:
+            return self._ob.head(self._store, key)["last_modified"].timestamp()
         except FileNotFoundError:
             return None
 

@@ -1,0 +1,214 @@
+"""The catalog on object storage (moto's S3 server on loopback): lock-free publishing by two processes at once,
+a publish killed midway, the device reader and the CLI over s3://, and the documented DuckDB query."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+import re
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from spotter.catalog.folder import Catalog
+from spotter.tiles.catalogdir import CatalogDirSource
+from tests.test_catalog import EPSG, TIDS, make_tile, stage
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def s3(tmp_path_factory):
+    """A moto S3 server on 127.0.0.1 and the standard AWS variables pointing at it; yields a bucket factory."""
+    pytest.importorskip("moto")
+    port = _free_port()
+    log = open(tmp_path_factory.mktemp("moto") / "moto.log", "wb")  # noqa: SIM115 - closed below
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)], stdout=log, stderr=log
+    )
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            urllib.request.urlopen(f"{url}/moto-api/", timeout=1).close()
+            break
+        except OSError:
+            assert proc.poll() is None and time.monotonic() < deadline, "moto server did not start"
+            time.sleep(0.2)
+    env = {
+        "AWS_ENDPOINT_URL": url,
+        "AWS_ACCESS_KEY_ID": "testing",
+        "AWS_SECRET_ACCESS_KEY": "testing",
+        "AWS_REGION": "us-east-1",
+        "SPOTTER_WORK_DIR": str(tmp_path_factory.mktemp("work")),
+    }
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    import boto3
+
+    client = boto3.client("s3")
+    made = []
+
+    def bucket(name: str) -> str:
+        client.create_bucket(Bucket=name)
+        made.append(name)
+        return f"s3://{name}/cat"
+
+    try:
+        yield bucket
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+        proc.terminate()
+        proc.wait(20)
+        log.close()
+
+
+def test_publish_read_verify_and_records_over_s3(s3):
+    url = s3("pub")
+    cat = Catalog.create(url)
+    assert cat.is_remote and cat.version == 0 and cat.records() == []
+    tiles = [make_tile(t, seed=i) for i, t in enumerate(TIDS)]
+    assert cat.publish([stage(cat, t) for t in tiles]) == 1
+    assert cat.publish([stage(cat, make_tile(TIDS[1], n_vp=3, seed=9), token="u")]) == 2
+    recs = {r.tile_id: r for r in Catalog.open(url).records()}
+    assert sorted(recs) == sorted(TIDS) and recs[TIDS[1]].version == 2 and recs[TIDS[1]].n_viewpoints == 3
+    assert cat.verify() == [] and len(cat.garbage()) == 1  # the superseded first TIDS[1]
+    assert list(cat.staging_dir.iterdir()) == []
+    import boto3
+
+    keys = sorted(o["Key"] for o in boto3.client("s3").list_objects_v2(Bucket="pub")["Contents"])
+    assert [k for k in keys if not k.startswith(("cat/tiles/", "cat/manifests/"))] == [
+        "cat/catalog.json",
+        "cat/catalog.parquet",
+        "cat/records.json",
+    ]
+    assert sum(k.startswith("cat/manifests/") for k in keys) == 3  # seq 0 (created), 1, 2
+    # the device reader over s3:// (obstore only, no pyarrow): tiles verified against their sha256
+    src = CatalogDirSource(url)
+    assert src.tile_ids() == sorted(TIDS) and src.version == 2
+    assert src.read_tile(TIDS[1]).n_viewpoints == 3 and src.tile_header(TIDS[0])["tile_id"] == TIDS[0]
+
+
+def test_cli_list_and_show_over_s3_give_lon_lat_bboxes(s3, run_cli):
+    import shapely
+
+    url = s3("cli")
+    cat = Catalog.create(url)
+    cat.publish([stage(cat, make_tile(t)) for t in TIDS])
+    res = run_cli("catalog", "list", "--catalog", url, "--json")
+    assert res.code == 0, res.err
+    rows = {t["tile_id"]: t for t in json.loads(res.out)["tiles"]}
+    for tid in TIDS:
+        want = shapely.from_wkb(cat.record(tid).geometry).bounds
+        assert rows[tid]["bbox"] == pytest.approx(want, abs=1e-7)
+    w, s, e, n = rows[TIDS[0]]["bbox"]
+    assert 2.1 < w < e < 2.2 and 41.4 < s < n < 41.5  # 430 km E, 4590 km N in UTM 31N: Barcelona
+    shown = json.loads(run_cli("catalog", "show", TIDS[0], "--catalog", url, "--json").out)
+    assert shown["bbox"] == rows[TIDS[0]]["bbox"]
+    res = run_cli("catalog", "list", "--catalog", "s3://cli/none")
+    assert res.code == 2 and res.err.strip().endswith("catalog not found (no catalog.json): s3://cli/none")
+    res = run_cli("catalog", "list", "--catalog", "ftp://x/y")
+    assert res.code == 2 and "unsupported catalog URL 'ftp://x/y'" in res.err
+
+
+def _publisher(url: str, worker: int, n: int) -> None:
+    cat = Catalog(url)
+    for k in range(n):
+        tid = f"{EPSG}_{5000 + worker}_{46000 + k}_100"
+        cat.publish([stage(cat, make_tile(tid, seed=k), region=f"w{worker}", token=f"{worker}-{k}")])
+
+
+def test_two_processes_publishing_into_s3_at_once_lose_no_record(s3):
+    url = s3("two")
+    Catalog.create(url)
+    ctx = multiprocessing.get_context("spawn")
+    procs = [ctx.Process(target=_publisher, args=(url, w, 6)) for w in range(2)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(120)
+        assert p.exitcode == 0
+    cat = Catalog.open(url)
+    assert len(cat.records()) == 12 and cat.version == 12
+    assert sorted(r.version for r in cat.records()) == list(range(1, 13))  # no version taken twice
+    assert sorted(t for h in cat.info()["history"] for t in h["tiles"]) == sorted(r.tile_id for r in cat.records())
+    assert cat.verify() == [] and cat.garbage() == []
+    assert json.loads(cat.store.get("records.json"))["version"] == 12  # the views caught up
+
+
+def _killed_publisher(url: str, at: str) -> None:
+    """Publish one tile and die by SIGKILL at `at`: right before the manifest switch, or right after it."""
+    from spotter.tiles.objstore import ObjectStore
+
+    cat = Catalog(url)
+    if at == "switch":
+        real = ObjectStore.create
+
+        def create(self, key, data):
+            if key.startswith("manifests/"):
+                os.kill(os.getpid(), 9)
+            return real(self, key, data)
+
+        ObjectStore.create = create
+    else:
+        Catalog._write_views = lambda self: os.kill(os.getpid(), 9)
+    cat.publish([stage(cat, make_tile(TIDS[0], n_vp=4, seed=5), token="k")])
+
+
+@pytest.mark.parametrize("at", ["switch", "views"])
+def test_a_publish_killed_midway_leaves_the_previous_version_readable(s3, at):
+    url = s3(f"kill-{at}")
+    cat = Catalog.create(url)
+    cat.publish([stage(cat, make_tile(t)) for t in TIDS])
+    before = {r.tile_id: r.sha256 for r in cat.records()}
+    proc = multiprocessing.get_context("spawn").Process(target=_killed_publisher, args=(url, at))
+    proc.start()
+    proc.join(120)
+    assert proc.exitcode == -9
+    src = CatalogDirSource(url)  # what a device reads: the previous version, every tile verified
+    assert src.version == 1 and all(src.read_tile(t).n_viewpoints == 2 for t in TIDS)
+    cat = Catalog.open(url)
+    assert cat.verify() == []
+    if at == "switch":  # the tile object went up, the manifest never switched: version 1 as it was
+        assert cat.version == 1 and {r.tile_id: r.sha256 for r in cat.records()} == before
+        garbage = cat.garbage()
+        assert len(garbage) == 1 and cat.prune_objects() == []  # too young: it could be a publish in flight
+        assert cat.prune_objects(older_than_s=0) == garbage and cat.garbage() == []
+    else:  # switched, views not rewritten: the manifest is the truth, and the next writer brings the views up
+        assert cat.version == 2 and cat.record(TIDS[0]).n_viewpoints == 4
+        Catalog.create(url)
+        assert CatalogDirSource(url).version == 2 and CatalogDirSource(url).read_tile(TIDS[0]).n_viewpoints == 4
+
+
+def _doc_query() -> str:
+    text = (ROOT / "docs" / "catalog.md").read_text()
+    return re.search(r"```sql\n(.*?)```", text, re.S).group(1)
+
+
+def test_documented_duckdb_query_over_the_catalog(tmp_path):
+    duckdb = pytest.importorskip("duckdb")
+    cat = Catalog.create(tmp_path / "cat")
+    cat.publish([stage(cat, make_tile(t, n_vp=i + 1)) for i, t in enumerate(TIDS)])
+    os.chdir(cat.root)  # the documented query reads catalog.parquet from the catalog folder
+    try:
+        rows = duckdb.sql(_doc_query()).fetchall()
+    finally:
+        os.chdir(ROOT)
+    # tiles whose bbox covering column overlaps the documented area, most viewpoints first
+    assert rows == [(TIDS[3], 4), (TIDS[1], 2)]
