@@ -17,9 +17,21 @@ from spotter.bench.stamps import read_stamp, settings_key, write_stamp
 from spotter.bench.suites import SUITES, get_suite
 from spotter.errors import InputError
 from spotter.geo import Projector
+from spotter.localize.engine import STAGES
 from spotter.localize.sequence import read_sequence
 
-SCORE_KEYS = {"ape_mean", "ape_median", "r3", "r5", "r10", "fps", "frames", "with_estimate"}
+SCORE_KEYS = {
+    "ape_mean",
+    "ape_median",
+    "r3",
+    "r5",
+    "r10",
+    "fps",
+    "ms_per_frame",
+    "ms_per_stage",
+    "frames",
+    "with_estimate",
+}
 DB_KEYS = {
     "viewpoints",
     "tiles",
@@ -175,11 +187,14 @@ def test_smoke_suite_end_to_end_and_reused(run_cli, tmp_path):
     data = json.loads((out / "results.json").read_text())
     assert set(data) == {"suite", "world", "machine", "methods", "gps_ablation", "database"}
     assert data["suite"] == "smoke" and data["world"] == "typical"
-    assert {"cpu", "cores", "ram_gib", "torch_threads"} <= set(data["machine"])
+    assert {"cpu", "cores", "ram_gib", "torch_threads", "reference", "reference_ms"} <= set(data["machine"])
+    assert data["machine"]["reference_ms"] > 0
     assert set(data["methods"]) == {"SpotterGPS", "Spotter", "GPS only", "AnyLocGPS", "AnyLoc", "Odometry"}
     for s in data["methods"].values():
         _check_scores(s)
-    assert data["methods"]["SpotterGPS"]["fps"] > 0
+    gps = data["methods"]["SpotterGPS"]
+    assert gps["fps"] > 0 and set(gps["ms_per_stage"]) == set(STAGES)
+    assert sum(gps["ms_per_stage"].values()) == pytest.approx(gps["ms_per_frame"], rel=1e-3)
     assert set(data["gps_ablation"]) == {"0", "30"}
     for per in data["gps_ablation"].values():
         assert set(per) == {"SpotterGPS", "GPS only", "AnyLocGPS"}
@@ -193,7 +208,7 @@ def test_smoke_suite_end_to_end_and_reused(run_cli, tmp_path):
     assert err["points"] > 0 and 0.0 < err["median"] <= err["p90"]
     assert all(0.0 <= v < 1.0 for v in db["filtered_share"].values())
     md = (out / "results.md").read_text()
-    assert "Table III" in md and "Table IV" in md and "first ground-truth position" in md
+    assert "Table III" in md and "Table IV" in md and "first ground-truth position" in md and "× reference" in md
 
     catalog = out / "worlds" / "typical" / "db" / "helsinki-tiny-xfeat"
     before = (json.loads((catalog / "catalog.json").read_text())["version"], (catalog / "catalog.parquet").read_bytes())
@@ -203,3 +218,33 @@ def test_smoke_suite_end_to_end_and_reused(run_cli, tmp_path):
     after = (json.loads((catalog / "catalog.json").read_text())["version"], (catalog / "catalog.parquet").read_bytes())
     assert after == before  # no rebuild: same catalog version and records
     assert json.loads((out / "results.json").read_text())["methods"] == data["methods"]  # runs reused, not redone
+
+
+def test_pooled_scores_give_time_per_frame_and_per_stage_from_the_trajectory(tmp_path):
+    from spotter.bench.scoring import pooled_scores
+    from spotter.localize.engine import FrameResult
+    from spotter.localize.output import write_csv
+
+    proj = Projector(32631)
+    e0, n0 = 430_000.0, 4_590_000.0
+    stage_ms = [dict.fromkeys(STAGES, 1.0) | {"features": 10.0}, dict.fromkeys(STAGES, 3.0) | {"features": 30.0}]
+    rows = [
+        FrameResult(str(k), 0.2 * k, e0 + d, n0, 0.0, "localized", ms=ms)
+        for k, (d, ms) in enumerate(zip((1.0, 4.0), stage_ms, strict=True))
+    ]
+    write_csv(tmp_path / "pred.csv", rows, 32631)
+    lat, lon = proj.to_latlon(e0, n0)
+    (tmp_path / "gt.csv").write_text(f"frame,t,lat,lon\n0,0.0,{lat},{lon}\n1,0.2,{lat},{lon}\n")
+    s = pooled_scores([(tmp_path / "pred.csv", tmp_path / "gt.csv")])
+    assert set(s) == SCORE_KEYS
+    # frame totals 14 and 42 ms (four stages at 1 or 3 ms, features at 10 or 30 ms)
+    assert s["ms_per_frame"] == pytest.approx(28.0) and s["fps"] == pytest.approx(1000 / 28.0)
+    assert s["ms_per_stage"] == pytest.approx(dict.fromkeys(STAGES, 2.0) | {"features": 20.0})
+    assert s["ape_mean"] == pytest.approx(2.5, abs=1e-3) and s["r3"] == 0.5 and s["r5"] == 1.0
+
+
+def test_the_reference_extraction_is_timed_on_this_machine():
+    from spotter.bench.machine import reference_ms
+
+    ms = reference_ms(rounds=1)
+    assert ms is not None and 0.0 < ms < 600_000.0

@@ -47,3 +47,39 @@ def write_raw_report(path: Path, command: str, payload: dict[str, Any]) -> None:
     report = {"command": command, "date": datetime.now(UTC).isoformat(timespec="seconds"), "machine": machine_info()}
     atomic_write_json(path, {**report, **payload}, indent=1)
     print(f"wrote {path}")
+
+
+REFERENCE = "eager-PyTorch XFeat (kornia), 1024 keypoints, 2 threads, one 640x360 frame"
+
+
+def reference_ms(rounds: int = 10) -> float | None:
+    """Median ms of the reference extraction on this machine now (issue 19's yardstick); None without XFeat.
+
+    Absolute speed varies about 2x between machines, so the localizer's speed is reported as a ratio to this.
+    """
+    import time
+
+    import numpy as np
+    import torch
+
+    from spotter.errors import NotBuiltError
+    from spotter.vision.features.xfeat import XFeatExtractor
+
+    try:
+        extractor = XFeatExtractor(runtime="torch")
+    except NotBuiltError:
+        return None
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 256, (360, 640, 3), dtype=np.uint8)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        times = []
+        for k in range(rounds + 2):  # two warm-up rounds
+            tic = time.perf_counter()
+            extractor.extract(image, 1024)
+            if k >= 2:
+                times.append((time.perf_counter() - tic) * 1000.0)
+    finally:
+        torch.set_num_threads(threads)
+    return float(np.median(times))

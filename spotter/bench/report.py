@@ -33,6 +33,27 @@ def _bytes(n: float) -> str:
     return f"{n:.1f} GiB"
 
 
+def _speed_lines(data: dict[str, Any]) -> list[str]:
+    """Per-stage time of each timed method, and its frame time as a multiple of the reference extraction."""
+    ref = data["machine"].get("reference_ms")
+    timed = {name: s for name, s in data["methods"].items() if s.get("ms_per_stage")}
+    if not timed:
+        return []
+    stages = list(next(iter(timed.values()))["ms_per_stage"])
+    lines = [
+        "",
+        f"Time per frame (ms) by stage; the reference is {data['machine'].get('reference', '–')}: "
+        f"{_num(ref, 1)} ms on this machine in this run.",
+        "",
+    ]
+    lines += [f"| Method | {' | '.join(stages)} | total | × reference |", "|---" + "|---:" * (len(stages) + 2) + "|"]
+    for name, s in timed.items():
+        ratio = s["ms_per_frame"] / ref if ref and s["ms_per_frame"] else None
+        cells = " | ".join(_num(s["ms_per_stage"][k], 1) for k in stages)
+        lines.append(f"| {name} | {cells} | {_num(s['ms_per_frame'], 1)} | {_num(ratio, 2)} |")
+    return lines
+
+
 def markdown(state: BenchState, data: dict[str, Any], plots: list[Path]) -> str:
     """The results.md text: set-up, Table III, Table IV, database, sequences, method notes and plots."""
     m = data["machine"]
@@ -54,6 +75,7 @@ def markdown(state: BenchState, data: dict[str, Any], plots: list[Path]) -> str:
         f"|---{SCORE_RULE}",
     ]
     lines += [f"| {name} {_score_cells(s)}" for name, s in data["methods"].items()]
+    lines += _speed_lines(data)
     lines += ["", "## Table IV — GPS-noise ablation (white noise σ regenerated on ground truth)", ""]
     lines += [f"| σ (m) | Method {SCORE_HEAD}", f"|---:|---{SCORE_RULE}"]
     for sigma, per_method in data["gps_ablation"].items():

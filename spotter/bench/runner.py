@@ -22,7 +22,7 @@ from typing import Any
 
 from spotter.bench.baselines import QueryDescriptors, describe_queries
 from spotter.bench.gps_noise import with_gps_sigma
-from spotter.bench.machine import machine_info
+from spotter.bench.machine import REFERENCE, machine_info, reference_ms
 from spotter.bench.methods import MethodSpec, RunInputs, suite_methods
 from spotter.bench.scoring import pooled_scores
 from spotter.bench.stamps import read_stamp, settings_key, stamp_path, write_stamp
@@ -336,7 +336,9 @@ def run_suite(
     tic = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     root = out / "worlds" / world
-    state = BenchState(suite_name, suite, out, machine_info(), world)
+    machine = machine_info()
+    machine["reference"], machine["reference_ms"] = REFERENCE, reference_ms()
+    state = BenchState(suite_name, suite, out, machine, world)
     backends = available_backends(list(suite["backends"]), state.notes)
     state.methods = suite_methods(backends)
     sigmas = [float(s) for s in suite["sigmas"]]

@@ -16,7 +16,18 @@ from spotter.eval.metrics import THRESHOLDS_M, frame_errors
 from spotter.eval.trajectory import read_trajectory
 from spotter.localize.sequence import read_ground_truth
 
-SCORE_KEYS = ("ape_mean", "ape_median", "r3", "r5", "r10", "fps", "frames", "with_estimate")
+SCORE_KEYS = (
+    "ape_mean",
+    "ape_median",
+    "r3",
+    "r5",
+    "r10",
+    "fps",
+    "ms_per_frame",
+    "ms_per_stage",
+    "frames",
+    "with_estimate",
+)
 
 
 def sequence_errors(pred_csv: Path, gt_csv: Path) -> tuple[np.ndarray, list[float]]:
@@ -24,6 +35,14 @@ def sequence_errors(pred_csv: Path, gt_csv: Path) -> tuple[np.ndarray, list[floa
     rows = read_trajectory(pred_csv)
     ape = frame_errors(rows, read_ground_truth(gt_csv)).ape
     return ape, [p.ms_total for p in rows if p.ms_total is not None]
+
+
+def stage_means(runs: list[tuple[Path, Path]]) -> dict[str, float] | None:
+    """Mean milliseconds per engine stage over every timed frame of the runs; None where nothing is timed."""
+    stages = [p.ms_stages for pred, _ in runs for p in read_trajectory(pred) if p.ms_stages]
+    if not stages:
+        return None
+    return {k: float(np.mean([s.get(k, 0.0) for s in stages])) for k in stages[0]}
 
 
 def pooled_scores(runs: list[tuple[Path, Path]]) -> dict[str, Any]:
@@ -45,6 +64,8 @@ def pooled_scores(runs: list[tuple[Path, Path]]) -> dict[str, Any]:
         "r5": recalls[1],
         "r10": recalls[2],
         "fps": len(ms) / total_s if total_s > 0 else None,
+        "ms_per_frame": 1000.0 * total_s / len(ms) if total_s > 0 else None,
+        "ms_per_stage": stage_means(runs),
         "frames": n,
         "with_estimate": len(ok) / n if n else 0.0,
     }

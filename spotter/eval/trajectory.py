@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import csv
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from spotter.errors import InputError
@@ -22,6 +22,7 @@ class PredictedPose:
     ms_total: float | None
     gps_lat: float | None
     gps_lon: float | None
+    ms_stages: dict[str, float] = field(default_factory=dict)  # ms per engine stage, from the ms_<stage> columns
 
 
 def _opt(text: str | None, what: str, where: str) -> float | None:
@@ -44,6 +45,7 @@ def read_trajectory(path: str | Path) -> list[PredictedPose]:
         missing = [c for c in REQUIRED if c not in (reader.fieldnames or [])]
         if missing:
             raise InputError(f"{path}: missing column(s) {', '.join(missing)}")
+        stage_columns = [c for c in reader.fieldnames or [] if c.startswith("ms_") and c != "ms_total"]
         for i, row in enumerate(reader, start=2):
             where = f"{path} row {i}"
             t = _opt(row["t"], "t", where)
@@ -64,6 +66,7 @@ def read_trajectory(path: str | Path) -> list[PredictedPose]:
                     _opt(row.get("ms_total"), "ms_total", where),
                     _opt(row.get("gps_lat"), "gps_lat", where),
                     _opt(row.get("gps_lon"), "gps_lon", where),
+                    {c[3:]: v for c in stage_columns if (v := _opt(row[c], c, where)) is not None},
                 )
             )
     if not out:
