@@ -289,3 +289,24 @@ def test_the_mapillary_factory_shares_its_limiter_through_the_cache_folder(tmp_p
         "rate-mapillary.bucket"
     )
     assert Path(a._limiter.path).parent == tmp_path
+
+
+def test_street_view_is_asked_with_fresh_metadata_per_sample_location(world, tmp_path):
+    """The gsv provider answers the same question with one uncached (free) metadata call per sample location."""
+    from spotter.imagery.gsv import METADATA_PATH, GsvProvider
+    from spotter.sim.server import serve_streetview
+
+    city, _, _, tid, tiles = world
+    sim = StreetViewSim(city, seed=0, renderer=world[1].renderer)  # its own capture model: this test re-dates an area
+    places = {v.sample_id: v for v in tiles[tid]}
+    with serve_streetview(sim) as server:
+        key = "AIza-stale-test"
+        provider = GsvProvider(city.map.epsg, base_url=server.url, key=key, cache_dir=tmp_path, rate_per_s=1000.0)
+        dates = [provider.metadata(v)["date"] for v in places.values()]
+        record = SimpleNamespace(tile_id=tid, capture_date_max=max(dates))
+        assert ask_provider(provider, [record], tiles) == {}
+        sim.recapture(TileKey.parse(tid).bounds, "2026-10")
+        n = len(server.log)
+        assert ask_provider(provider, [record], tiles) == {tid: "2026-10"}
+        asks = server.log[n:]
+    assert len(asks) == len(places) and {r.path for r in asks} == {METADATA_PATH}

@@ -130,6 +130,17 @@ class StreetViewSim:
             for (_, p), e, h in zip(run, pos, head, strict=True)
         ]
 
+    def recapture(self, bounds: tuple[float, float, float, float], date: str) -> list[Pano]:
+        """Give the panos whose reported position lies in UTM `bounds` (e0, n0, e1, n1) a newer capture `date`
+        (YYYY-MM), as a new capture run of that area would; returns the re-dated panos."""
+        e0, n0, e1, n1 = bounds
+        changed = []
+        for i, p in enumerate(self.panos):
+            if e0 <= p.reported_easting < e1 and n0 <= p.reported_northing < n1:
+                self.panos[i] = self._by_id[p.pano_id] = replace(p, date=date)
+                changed.append(self.panos[i])
+        return changed
+
     def nearest(self, easting: float, northing: float, radius_m: float = 50.0) -> Pano | None:
         """The pano whose reported position is nearest to a UTM point (as the service snaps); None beyond radius_m."""
         dist, idx = self._tree.query([easting, northing])
