@@ -80,7 +80,7 @@ def build(
     region: str = typer.Option(None, help="Built-in city (helsinki|eixample|oldtown) or a `sim city` folder."),
     osm: Path = typer.Option(None, help="A local .osm or .osm.pbf file (instead of --region)."),
     bbox: str = typer.Option(None, help="Restrict to W,S,E,N in degrees."),
-    imagery: str = typer.Option("sim", help="sim | gsv | folder:PATH"),
+    imagery: str = typer.Option("sim", help="sim | gsv | mapillary | folder:PATH"),
     catalog: str = typer.Option(..., help="Catalog folder or object-store URL (s3://bucket/prefix, gs://, file://)."),
     tile_size: float = typer.Option(None, help="Tile edge in metres (default 250)."),
     features: str = typer.Option(None, help="xfeat | sift | aliked | disk | superpoint"),
@@ -110,10 +110,13 @@ def refresh(
     config: Path = typer.Option(None, help="YAML configuration file."),
     workers: int = typer.Option(2, help="Local Dask worker processes."),
     dask_address: str = typer.Option(None, help="Address of an existing Dask scheduler."),
+    ask_imagery: bool = typer.Option(
+        False, "--ask-imagery", help="Ask the imagery provider (gsv, mapillary) which tiles have newer imagery."
+    ),
 ) -> None:
     """Rebuild only the stale tiles of a catalog."""
     from spotter.catalog.folder import Catalog
-    from spotter.catalog.stale import find_stale_tiles
+    from spotter.catalog.stale import find_stale_tiles, provider_newer_imagery
     from spotter.flows.runtime import refresh_lock
 
     cat = Catalog.open(catalog)  # a missing catalog is a usage error before any server starts
@@ -121,8 +124,10 @@ def refresh(
         SpotterConfig.from_yaml(config)  # so is bad YAML
     if dask_address is None and workers < 1:
         raise InputError(f"--workers must be at least 1, got {workers}")
+    config_path = str(config) if config else None
     with refresh_lock(cat.root):  # nothing stale: answered from the catalog, without importing Prefect
-        nothing_stale = not find_stale_tiles(cat.location, max_age, str(config) if config else None)
+        newer = provider_newer_imagery(cat.location, config_path) if ask_imagery else None
+        nothing_stale = not find_stale_tiles(cat.location, max_age, config_path, newer)
     if nothing_stale:
         print_summary({"stale": {}, "builds": []})
         return
@@ -130,7 +135,7 @@ def refresh(
 
     with _live_progress() as (on_start, on_progress):
         summary = run_refresh(
-            catalog, max_age, config, workers, dask_address, on_start=on_start, on_progress=on_progress
+            catalog, max_age, config, workers, dask_address, newer, on_start=on_start, on_progress=on_progress
         )
     print_summary(summary)
     if any(b["failed"] for b in summary["builds"]):
