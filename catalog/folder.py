@@ -393,7 +393,8 @@ class Catalog(CatalogLayout):
         """Export the catalog as a static STAC catalog (see catalog.stac); returns the root JSON path."""
         from spotter.catalog.stac import write_stac
 
-        return write_stac(self, Path(out_dir))
+        manifest = self.manifest()
+        return write_stac(self._records_of(manifest), self, int(manifest["version"]), Path(out_dir))
 
 
 def _objects(keys: list[str]) -> list[str]:

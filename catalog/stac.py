@@ -16,12 +16,12 @@ from typing import TYPE_CHECKING, Any
 
 import shapely
 
+from spotter.catalog.records import TileRecord
 from spotter.geo import TileKey
+from spotter.tiles.layout import CatalogLayout, tile_object_relpath
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
-
-    from spotter.catalog.folder import Catalog
 
 PROJECTION_V1_1 = "https://stac-extensions.github.io/projection/v1.1.0/schema.json"
 FILE_V2_1 = "https://stac-extensions.github.io/file/v2.1.0/schema.json"
@@ -29,24 +29,20 @@ SHA256_MULTIHASH = "1220"  # multihash prefix: sha2-256, 32 bytes
 ITEM_PROPERTIES = ("region", "version", "n_viewpoints", "n_keypoints", "config_hash", "codebook_id", "imagery")
 
 
-def _asset_href(cat: Catalog, key: str) -> str:
+def _asset_href(cat: CatalogLayout, key: str) -> str:
     return f"{cat.location}/{key}" if cat.is_remote else str((cat.root / key).resolve())
 
 
-def write_stac(cat: Catalog, out_dir: Path) -> Path:
-    """Write `out_dir/catalog.json` and one Item per published tile of `cat`; returns the root JSON's path.
-
-    Local tile assets get hrefs relative to their Item; an object-store catalog's assets keep their URL."""
+def write_stac(records: list[TileRecord], cat: CatalogLayout, version: int, out_dir: Path) -> Path:
+    """Write `out_dir/catalog.json` and one Item per record of catalog `cat` at `version`; returns the root
+    JSON's path. Local tile assets get hrefs relative to their Item; an object-store catalog's keep their URL."""
     import pystac
 
-    from spotter.tiles.layout import tile_object_relpath
-
-    manifest = cat.manifest()
     stac = pystac.Catalog(
         id=f"spotter-{Path(cat.location).name or 'catalog'}",
-        description=f"Spotter facade-landmark tiles, catalog version {manifest['version']}",
+        description=f"Spotter facade-landmark tiles, catalog version {version}",
     )
-    for rec in cat.records():
+    for rec in records:
         geom = shapely.from_wkb(rec.geometry)
         item = pystac.Item(
             id=rec.tile_id,
