@@ -127,8 +127,11 @@ def test_cli_list_and_show_over_s3_give_lon_lat_bboxes(s3, run_cli):
     assert res.code == 2 and "unsupported catalog URL 'ftp://x/y'" in res.err
 
 
-def _publisher(url: str, worker: int, n: int) -> None:
+def _publisher(url: str, worker: int, n: int, after_version: int = 0) -> None:
     cat = Catalog(url)
+    deadline = time.monotonic() + 600
+    while cat.version < after_version and time.monotonic() < deadline:  # start once the other writer published
+        time.sleep(0.2)
     for k in range(n):
         tid = f"{EPSG}_{5000 + worker}_{46000 + k}_100"
         cat.publish([stage(cat, make_tile(tid, seed=k), region=f"w{worker}", token=f"{worker}-{k}")])
@@ -212,3 +215,55 @@ def test_documented_duckdb_query_over_the_catalog(tmp_path):
         os.chdir(ROOT)
     # tiles whose bbox covering column overlaps the documented area, most viewpoints first
     assert rows == [(TIDS[3], 4), (TIDS[1], 2)]
+
+
+SMALL = {
+    "sampling": {"spacing_m": 150.0, "views_segment": 1, "views_intersection": 1},
+    "imagery": {"width": 160, "height": 120},
+    "features": {"backend": "sift", "db_max_keypoints": 96},
+    "global_desc": {"clusters": 4, "pca_dim": 0, "codebook_samples": 400, "codebook_images": 4},
+    "tiles": {"size_m": 150.0},
+}
+
+
+@pytest.mark.slow
+def test_spotter_build_then_refresh_into_s3_beside_a_second_writer(s3, tmp_path):
+    """`spotter build` and `spotter refresh` publish into s3:// (no local folder named `s3:`), the refresh while
+    another process publishes into the same catalog: every record of both is there, one version each."""
+    url = s3("slow")
+    (tmp_path / "small.json").write_text(json.dumps(SMALL))
+    env = {**os.environ, "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "TMPDIR": str(tmp_path)}
+    env.pop("PREFECT_API_URL", None)
+    spotter = str(Path(sys.executable).with_name("spotter"))
+    common = ["--catalog", url, "--workers", "1", "--config", str(tmp_path / "small.json")]
+    area = ["--region", "eixample", "--bbox", "2.1600,41.3912,2.1613,41.3934"]  # two of its tiles
+    res = subprocess.run([spotter, "build", *area, *common], env=env, cwd=tmp_path, capture_output=True)
+    assert res.returncode == 0, res.stderr[-2000:]
+    built = sorted(b["tile_id"] for b in json.loads(res.stdout)["built"])
+    assert built and not (tmp_path / "s3:").exists()
+    cat = Catalog.open(url)
+    assert sorted(r.tile_id for r in cat.records()) == built and cat.version == len(built)
+    # the second writer publishes while the refresh does (after its first rebuilt tile: the refresh has chosen
+    # its stale tiles by then, and the second writer's region is not one a refresh could rebuild)
+    other = multiprocessing.get_context("spawn").Process(target=_publisher, args=(url, 7, 4, len(built) + 1))
+    refresh = subprocess.Popen(
+        [spotter, "refresh", "--max-age", "0", *common[:4]],
+        env=env,
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    other.start()
+    out, err = refresh.communicate(timeout=600)
+    other.join(120)
+    assert refresh.returncode == 0 and other.exitcode == 0, err[-2000:]
+    rebuilt = sorted(t for b in json.loads(out)["builds"] for t in (x["tile_id"] for x in b["built"]))
+    assert rebuilt == built
+    cat = Catalog.open(url)
+    recs = {r.tile_id: r for r in cat.records()}
+    mine = sorted(f"{EPSG}_{5007}_{46000 + k}_100" for k in range(4))
+    assert sorted(recs) == sorted(built + mine)  # the refresh's records and the other writer's, none lost
+    n = len(built) * 2 + len(mine)
+    assert cat.version == n and sorted(h["version"] for h in cat.info()["history"]) == list(range(1, n + 1))
+    assert all(recs[t].version > len(built) for t in built) and cat.verify() == []
+    assert not (tmp_path / "s3:").exists()
