@@ -103,6 +103,9 @@ def test_publish_read_verify_and_records_over_s3(s3):
     src = CatalogDirSource(url)
     assert src.tile_ids() == sorted(TIDS) and src.version == 2
     assert src.read_tile(TIDS[1]).n_viewpoints == 3 and src.tile_header(TIDS[0])["tile_id"] == TIDS[0]
+    from spotter.localize.tilestore import open_source
+
+    assert open_source(url).tile_ids() == sorted(TIDS)  # what `spotter localize --db s3://...` opens
 
 
 def test_cli_list_and_show_over_s3_give_lon_lat_bboxes(s3, run_cli):
@@ -218,12 +221,12 @@ def test_documented_duckdb_query_over_the_catalog(tmp_path):
 
 
 SMALL = {
-    "sampling": {"spacing_m": 150.0, "views_segment": 1, "views_intersection": 1},
+    "sampling": {"spacing_m": 300.0, "views_segment": 1, "views_intersection": 1},
     "imagery": {"width": 160, "height": 120},
     "features": {"backend": "sift", "db_max_keypoints": 96},
     "global_desc": {"clusters": 4, "pca_dim": 0, "codebook_samples": 400, "codebook_images": 4},
-    "tiles": {"size_m": 150.0},
-}
+    "tiles": {"size_m": 300.0},
+}  # tests/test_flows.py's small build, sparser: a few tiles of the eixample
 
 
 @pytest.mark.slow
@@ -236,7 +239,7 @@ def test_spotter_build_then_refresh_into_s3_beside_a_second_writer(s3, tmp_path)
     env.pop("PREFECT_API_URL", None)
     spotter = str(Path(sys.executable).with_name("spotter"))
     common = ["--catalog", url, "--workers", "1", "--config", str(tmp_path / "small.json")]
-    area = ["--region", "eixample", "--bbox", "2.1600,41.3912,2.1613,41.3934"]  # two of its tiles
+    area = ["--region", "eixample"]
     res = subprocess.run([spotter, "build", *area, *common], env=env, cwd=tmp_path, capture_output=True)
     assert res.returncode == 0, res.stderr[-2000:]
     built = sorted(b["tile_id"] for b in json.loads(res.stdout)["built"])

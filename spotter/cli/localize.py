@@ -18,7 +18,7 @@ if TYPE_CHECKING:
 
 
 def localize_to_files(
-    db: Path,
+    db: str | Path,
     sequence: Path,
     mode: str,
     out: Path,
@@ -64,7 +64,9 @@ def localize_to_files(
 
 
 def localize(
-    db: Path = typer.Option(..., help="Catalog folder, bundle file, or device store (`spotter sync`)."),
+    db: str = typer.Option(
+        ..., help="Catalog folder or URL (s3://bucket/prefix), bundle file, or device store (`spotter sync`)."
+    ),
     sequence: Path = typer.Option(..., help="Sequence folder (camera.json, frames.csv, frames/)."),
     mode: str = typer.Option("gps", help="gps (SpotterGPS) | free (Spotter, GPS-free)."),
     out: Path = typer.Option(..., help="Trajectory CSV to write (GeoJSON and TUM files beside it)."),

@@ -27,10 +27,19 @@ def open_source(path: str | Path, trust: BundleTrust | None = None) -> TileSourc
     by what the path is.
 
     A bundle is verified with TUF against `trust` (the repository's root.json and/or the device's trusted
-    metadata folder); without one it is refused.
+    metadata folder); without one it is refused. An s3://, gs:// or file:// URL is a catalog on object storage
+    (read through obstore, the `objstore` extra).
     """
-    path = Path(path)
+    from spotter.tiles.objstore import is_url
+
     given = trust is not None and (trust.root is not None or trust.trusted_dir is not None)
+    if is_url(path):
+        from spotter.tiles.catalogdir import CatalogDirSource
+
+        if given:
+            raise InputError(f"--root and --trusted verify bundles; {path} is a catalog, not a bundle file")
+        return CatalogDirSource(str(path))
+    path = Path(path)
     if path.is_dir():
         from spotter.tiles.catalogdir import CatalogDirSource
         from spotter.tiles.devicestore import DeviceStoreSource, is_device_store
