@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import multiprocessing
 from datetime import UTC, datetime, timedelta
@@ -259,3 +260,32 @@ def test_clean_staging_removes_only_old_leftovers(tmp_path):
         os.utime(p, (time.time() - 7200, time.time() - 7200))
     assert cat.clean_staging(older_than_s=3600) == 2
     assert [p.name for p in cat.staging_dir.iterdir()] == [fresh.name]
+
+
+def test_a_format_1_folder_is_migrated_to_manifests_on_open(tmp_path):
+    """A folder written before manifests (tiles/<id>.zarr.zip replaced in place, records in catalog.parquet)."""
+    from spotter.catalog.geoparquet import write_records
+
+    root = tmp_path / "old"
+    (root / "tiles").mkdir(parents=True)
+    records = []
+    for i, tid in enumerate(TIDS[:2]):
+        path = root / "tiles" / f"{tid}.zarr.zip"
+        sha = write_tile(make_tile(tid, seed=i), path)
+        records.append(
+            dataclasses.replace(record_for_tile(make_tile(tid), sha, path.stat().st_size, "r", "sim"), version=i + 1)
+        )
+    write_records(records, root / "catalog.parquet")
+    history = [
+        {"version": i + 1, "published_at": "2024-01-01T00:00:00+00:00", "tiles": [r.tile_id]}
+        for i, r in enumerate(records)
+    ]
+    (root / "catalog.json").write_text(json.dumps({"format": 1, "version": 2, "regions": {}, "history": history}))
+    cat = Catalog.open(root)
+    assert cat.version == 2 and [(r.tile_id, r.sha256, r.version) for r in cat.records()] == [
+        (r.tile_id, r.sha256, r.version) for r in records
+    ]
+    assert cat.verify() == [] and cat.info()["history"] == history and cat.info()["format"] == 2
+    assert cat.tile_path(TIDS[0]).name == f"{TIDS[0]}.{records[0].sha256}.zarr.zip"
+    assert CatalogDirSource(root).read_tile(TIDS[1]).n_viewpoints == 2
+    assert cat.publish([stage(cat, make_tile(TIDS[2]))]) == 3
