@@ -130,15 +130,24 @@ def _stage(cat: Catalog, tid: str, seed: int) -> StagedTile:
 @pytest.mark.parametrize("where", ["tile object", "manifest"])
 def test_disk_full_while_publishing_changes_no_published_file(cat, monkeypatch, where):
     """ENOSPC while a tile object or the next manifest is written: old tiles, records and versions stay."""
-    from spotter.tiles.objstore import LocalStore
-
     staged = [_stage(cat, TIDS[1], 7), _stage(cat, TIDS[2], 7)]
     before = snapshot(cat.tiles_dir), {r.tile_id: r.sha256 for r in cat.records()}, cat.version
+    real_write = Path.write_bytes
 
-    def full(*_a, **_k):
+    def copy_until_full(src, dst):  # the disk fills up partway through the tile object's temp file
+        real_write(Path(dst), Path(src).read_bytes()[:100])
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(LocalStore, "create_from_file" if where == "tile object" else "create", full)
+    def write_until_full(self, data):  # ... or partway through the next manifest's temp file
+        if self.parent.name != "manifests":
+            return real_write(self, data)
+        real_write(self, data[:10])
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    if where == "tile object":
+        monkeypatch.setattr("spotter.tiles.objstore.shutil.copyfile", copy_until_full)
+    else:
+        monkeypatch.setattr(Path, "write_bytes", write_until_full)
     with pytest.raises(OSError, match="No space left on device"):
         cat.publish(staged)
     after = snapshot(cat.tiles_dir)
@@ -155,7 +164,7 @@ def test_disk_full_while_publishing_changes_no_published_file(cat, monkeypatch, 
         )
     )
     assert cat.verify() == [] and all(s.path.is_file() for s in staged)  # staged files kept for the retry
-    assert [p.name for p in cat.root.rglob("*.tmp")] == []
+    assert [p.name for p in cat.root.rglob("*.tmp")] == []  # no half-written temp file left behind
     monkeypatch.undo()
     old = {f"tiles/{t}.{sha}.zarr.zip" for t, sha in before[1].items() if t in (TIDS[1], TIDS[2])}
     assert cat.publish(staged) == 2 and cat.verify() == [] and set(cat.garbage()) == old  # superseded only

@@ -101,14 +101,22 @@ class LocalStore:
         path = self._path(key)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = temp_path(path)
-        tmp.write_bytes(data)
+        try:
+            tmp.write_bytes(data)
+        except BaseException:  # disk full: no temp file left behind
+            tmp.unlink(missing_ok=True)
+            raise
         return self._link_new(tmp, path)
 
     def create_from_file(self, key: str, path: Path) -> bool:
         dest = self._path(key)
         dest.parent.mkdir(parents=True, exist_ok=True)
         tmp = temp_path(dest)
-        shutil.copyfile(path, tmp)
+        try:
+            shutil.copyfile(path, tmp)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
         return self._link_new(tmp, dest)
 
     def size(self, key: str) -> int | None:
