@@ -83,6 +83,13 @@ def test_publish_writes_geoparquet_that_matches_the_files(tmp_path):
     # GeoParquet metadata: WKB polygons in lon/lat, readable by geopandas as a layer
     meta = json.loads(pq.read_schema(cat.parquet_path).metadata[b"geo"])
     assert meta["primary_column"] == "geometry" and meta["columns"]["geometry"]["encoding"] == "WKB"
+    # GeoParquet 1.1 bbox covering: a struct column of each polygon's bounds, declared in the metadata
+    assert meta["version"] == "1.1.0" and meta["columns"]["geometry"]["covering"] == {
+        "bbox": {k: ["bbox", k] for k in ("xmin", "ymin", "xmax", "ymax")}
+    }
+    boxes = {row["tile_id"]: row["bbox"] for row in pq.read_table(cat.parquet_path).to_pylist()}
+    for t in TIDS:
+        assert tuple(boxes[t].values()) == shapely.from_wkb(recs[t].geometry).bounds
     import geopandas
 
     gdf = geopandas.read_parquet(cat.parquet_path)
