@@ -108,6 +108,13 @@ def test_publish_read_verify_and_records_over_s3(s3):
     assert open_source(url).tile_ids() == sorted(TIDS)  # what `spotter localize --db s3://...` opens
 
 
+def test_a_missing_bucket_is_one_line_bad_input(s3):
+    from spotter.errors import InputError
+
+    with pytest.raises(InputError, match=r"^s3://nobucket/cat: no such bucket"):
+        Catalog.create("s3://nobucket/cat")
+
+
 def test_cli_list_and_show_over_s3_give_lon_lat_bboxes(s3, run_cli):
     import shapely
 

@@ -13,12 +13,13 @@ from __future__ import annotations
 import os
 import shutil
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 from spotter.errors import InputError
 from spotter.fileio import atomic_write_bytes, temp_path
 
 URL_SCHEMES = ("s3://", "gs://", "file://")
+_RAISE = object()  # ObjectStore._call: no stand-in value for a missing object
 
 
 def is_url(location: str | Path) -> bool:
@@ -141,8 +142,15 @@ class LocalStore:
         self._path(key).unlink(missing_ok=True)
 
 
+class StoreError(OSError):
+    """Object storage failed in a way a retry may fix (network, server error); the message is one line."""
+
+
 class ObjectStore:
-    """An s3://, gs:// or file:// URL as a Store, through obstore (imported here only)."""
+    """An s3://, gs:// or file:// URL as a Store, through obstore (imported here only).
+
+    obstore's errors become one line: a missing object is None, a missing bucket or denied access is bad input
+    (InputError), anything else (network, 5xx after obstore's own retries) a StoreError."""
 
     def __init__(self, url: str) -> None:
         try:
@@ -156,53 +164,73 @@ class ObjectStore:
         kwargs = {"mkdir": True} if url.startswith("file://") else {"client_options": options}
         self._store = from_url(self.location, **kwargs)
 
-    def get(self, key: str) -> bytes | None:
+    def _call(self, what: str, fn: Any, *args: Any, missing: Any = _RAISE, **kwargs: Any) -> Any:
+        """`fn(store, *args)`; a missing object gives `missing` (when given), other errors one line."""
+        from obstore.exceptions import (
+            AlreadyExistsError,
+            BaseError,
+            PermissionDeniedError,
+            PreconditionError,
+            UnauthenticatedError,
+        )
+
         try:
-            return bytes(self._ob.get(self._store, key).bytes())
-        except FileNotFoundError:
-            return None
+            return fn(self._store, *args, **kwargs)
+        except (AlreadyExistsError, PreconditionError):
+            raise
+        except FileNotFoundError as exc:
+            if missing is not _RAISE:
+                return missing
+            raise InputError(f"{self.location}: no such bucket or object ({_first_line(exc)})") from None
+        except (PermissionDeniedError, UnauthenticatedError) as exc:
+            raise InputError(f"{self.location}: access denied to {what} ({_first_line(exc)})") from None
+        except BaseError as exc:
+            if "404 Not Found" in str(exc):  # S3 answers a listing of a missing bucket with a generic 404
+                raise InputError(f"{self.location}: no such bucket ({_first_line(exc)})") from None
+            raise StoreError(f"{self.location}: {what} failed: {_first_line(exc)}") from None
+
+    def get(self, key: str) -> bytes | None:
+        result = self._call(f"get {key}", self._ob.get, key, missing=None)
+        return None if result is None else bytes(result.bytes())
 
     def put(self, key: str, data: bytes) -> None:
-        self._ob.put(self._store, key, data)  # one PUT: atomic on S3 and GCS
+        self._call(f"put {key}", self._ob.put, key, data)  # one PUT: atomic on S3 and GCS
 
     def create(self, key: str, data: bytes) -> bool:
-        from obstore.exceptions import AlreadyExistsError, PreconditionError
-
-        try:
-            self._ob.put(self._store, key, data, mode="create")
-            return True
-        except (AlreadyExistsError, PreconditionError):
-            return False
+        return self._create(key, data)
 
     def create_from_file(self, key: str, path: Path) -> bool:
+        return self._create(key, Path(path))
+
+    def _create(self, key: str, data: bytes | Path) -> bool:
         from obstore.exceptions import AlreadyExistsError, PreconditionError
 
         try:
-            self._ob.put(self._store, key, Path(path), mode="create")
+            self._call(f"create {key}", self._ob.put, key, data, mode="create")
             return True
         except (AlreadyExistsError, PreconditionError):
             return False
 
     def size(self, key: str) -> int | None:
-        try:
-            return int(self._ob.head(self._store, key)["size"])
-        except FileNotFoundError:
-            return None
+        meta = self._call(f"head {key}", self._ob.head, key, missing=None)
+        return None if meta is None else int(meta["size"])
 
     def modified(self, key: str) -> float | None:
-        try:
-            return self._ob.head(self._store, key)["last_modified"].timestamp()
-        except FileNotFoundError:
-            return None
+        meta = self._call(f"head {key}", self._ob.head, key, missing=None)
+        return None if meta is None else meta["last_modified"].timestamp()
 
     def list(self, prefix: str) -> list[str]:
-        return sorted(m["path"] for batch in self._ob.list(self._store, prefix=f"{prefix}/") for m in batch)
+        def listing(store: Any, pre: str) -> list[str]:
+            return sorted(m["path"] for batch in self._ob.list(store, prefix=pre) for m in batch)
+
+        return self._call(f"list {prefix}/", listing, f"{prefix}/")
 
     def delete(self, key: str) -> None:
-        try:
-            self._ob.delete(self._store, key)
-        except FileNotFoundError:
-            pass
+        self._call(f"delete {key}", self._ob.delete, key, missing=None)
+
+
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).splitlines() or [type(exc).__name__])[0][:300]
 
 
 def open_store(location: str | Path) -> Store:
