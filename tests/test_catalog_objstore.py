@@ -115,7 +115,7 @@ def test_a_missing_bucket_is_one_line_bad_input(s3):
         Catalog.create("s3://nobucket/cat")
 
 
-def test_cli_list_and_show_over_s3_give_lon_lat_bboxes(s3, run_cli):
+def test_cli_list_show_and_stac_over_s3(s3, run_cli, tmp_path):
     import shapely
 
     url = s3("cli")
@@ -131,6 +131,10 @@ def test_cli_list_and_show_over_s3_give_lon_lat_bboxes(s3, run_cli):
     assert 2.1 < w < e < 2.2 and 41.4 < s < n < 41.5  # 430 km E, 4590 km N in UTM 31N: Barcelona
     shown = json.loads(run_cli("catalog", "show", TIDS[0], "--catalog", url, "--json").out)
     assert shown["bbox"] == rows[TIDS[0]]["bbox"]
+    res = run_cli("catalog", "stac", "--catalog", url, "--out", tmp_path / "stac")
+    assert res.code == 0 and json.loads(res.out)["validated"] == 5, res.err
+    item = json.loads(next((tmp_path / "stac").rglob(f"{TIDS[0]}.json")).read_text())
+    assert item["assets"]["tile"]["href"] == f"{url}/tiles/{TIDS[0]}.{cat.record(TIDS[0]).sha256}.zarr.zip"
     res = run_cli("catalog", "list", "--catalog", "s3://cli/none")
     assert res.code == 2 and res.err.strip().endswith("catalog not found (no catalog.json): s3://cli/none")
     res = run_cli("catalog", "list", "--catalog", "ftp://x/y")
