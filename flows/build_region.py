@@ -7,11 +7,13 @@ is published as soon as it is done (one catalog version per tile), so a crash lo
 
 from __future__ import annotations
 
+import queue
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 from prefect import flow, get_run_logger
-from prefect.futures import as_completed
+from prefect.futures import PrefectFuture
 from prefect_dask import DaskTaskRunner
 
 from spotter.catalog.folder import Catalog, StagedTile, utc_now
@@ -23,6 +25,40 @@ from spotter.flows.progress import BuildProgress, report
 from spotter.region import RegionSpec, load_map, region_viewpoints
 from spotter.tasks.build import build_tile_task, viewpoints_to_params
 from spotter.tasks.codebook import ensure_codebook
+
+# No tile finished for this long means the build is stuck (a lost worker, a hung fetch): it fails naming the
+# tiles still unfinished instead of waiting forever. A tile takes seconds to a few minutes; this is generous.
+TILE_STALL_TIMEOUT_S = 1800.0
+RESULT_TIMEOUT_S = 60.0  # fetching the small summary of a tile that is already done
+
+
+class BuildStalled(TimeoutError):
+    """No tile of a build finished within the stall timeout."""
+
+
+def finished(futures: list[PrefectFuture], names: dict[Any, str], stall_timeout_s: float) -> Iterator[PrefectFuture]:
+    """Yield each future as it finishes; raise BuildStalled when none finished for `stall_timeout_s` seconds.
+
+    Hand-written because `as_completed(timeout=...)` keeps one deadline for the whole iteration, across its
+    yields: it would count (and, by SIGALRM, interrupt) the publishing done between tiles, and bound the whole
+    build instead of the wait for the next tile. `names` maps a future's task_run_id to the tile it builds.
+    """
+    done: queue.SimpleQueue[PrefectFuture] = queue.SimpleQueue()
+    for future in futures:
+        future.add_done_callback(done.put)  # called at once for a future already done
+    pending = {f.task_run_id for f in futures}
+    while pending:
+        try:
+            future = done.get(timeout=stall_timeout_s)
+        except queue.Empty:
+            stuck = sorted(names.get(t, str(t)) for t in pending)
+            more = f" and {len(stuck) - 10} more" if len(stuck) > 10 else ""
+            raise BuildStalled(
+                f"build stalled: no tile finished in {stall_timeout_s:g} s; unfinished: {', '.join(stuck[:10])}{more}"
+            ) from None
+        if future.task_run_id in pending:
+            pending.discard(future.task_run_id)
+            yield future
 
 
 def _is_current(cat: Catalog, rec: TileRecord | None, config_hash: str, codebook_id: str, osm_sha: str) -> bool:
@@ -50,8 +86,12 @@ def build_region(
     catalog_dir: str,
     config: dict[str, Any],
     only_tiles: list[str] | None = None,
+    stall_timeout_s: float = TILE_STALL_TIMEOUT_S,
 ) -> dict[str, Any]:
-    """Build (or resume) one region into the catalog; `only_tiles` forces a rebuild of exactly those tiles."""
+    """Build (or resume) one region into the catalog; `only_tiles` forces a rebuild of exactly those tiles.
+
+    The build fails (BuildStalled, naming the unfinished tiles) when no tile finishes for `stall_timeout_s`.
+    """
     logger = get_run_logger()
     region = RegionSpec.from_dict(spec)
     cfg = SpotterConfig.from_dict(config)
@@ -93,9 +133,9 @@ def build_region(
     ]
     tile_of = {f.task_run_id: t for f, t in zip(futures, todo, strict=True)}
     built, failed, counts, histograms = [], {}, [], []
-    for future in as_completed(futures):
+    for future in finished(futures, tile_of, stall_timeout_s):
         try:
-            summary = future.result()
+            summary = future.result(timeout=RESULT_TIMEOUT_S)
         except Exception as exc:  # a tile that failed all its retries; the others carry on
             release(future)
             failed[tile_of[future.task_run_id]] = f"{type(exc).__name__}: {exc}"

@@ -28,6 +28,7 @@ from spotter.errors import InputError
 
 SERVER_START_TIMEOUT_S = 120.0
 CLUSTER_CLOSE_TIMEOUT_S = 60.0  # how long local workers get to exit on their own at the end of a build
+WORKER_START_TIMEOUT_S = 300.0  # a local worker that has not reached the scheduler by then fails the start
 CATALOG_ENV = "SPOTTER_CATALOG"  # the catalog folder a deployment run uses when no catalog_dir is given
 REFRESH_LOCK = ".refresh.lock"  # in the catalog folder: held by the one refresh running on it
 
@@ -169,13 +170,37 @@ def _cores() -> int:
 
 @contextmanager
 def dask_cluster(workers: int, address: str | None, scratch: Path) -> Iterator[DaskCluster]:
-    """Connect to `address`, or start a LocalCluster of `workers` single-threaded processes on 127.0.0.1."""
+    """Connect to `address`, or start a LocalCluster of `workers` single-threaded processes on 127.0.0.1.
+
+    Dask's scratch space is a fresh folder under `scratch` for this cluster alone, removed at the end: two
+    builds of catalogs with the same name (two tests, two users) never share worker folders or Dask's locks.
+    """
+    scratch.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="build-", dir=scratch, ignore_cleanup_errors=True) as own:
+        with _dask_temporary_directory(Path(own)):
+            yield from _cluster(workers, address, Path(own))
+
+
+@contextmanager
+def _dask_temporary_directory(folder: Path) -> Iterator[None]:
+    """Point Dask (this process's config, and worker processes through the env var) at `folder`, then restore."""
     import dask
+
+    before = os.environ.get("DASK_TEMPORARY_DIRECTORY")
+    os.environ["DASK_TEMPORARY_DIRECTORY"] = str(folder)
+    try:
+        with dask.config.set({"temporary-directory": str(folder)}):
+            yield
+    finally:
+        if before is None:
+            os.environ.pop("DASK_TEMPORARY_DIRECTORY", None)
+        else:
+            os.environ["DASK_TEMPORARY_DIRECTORY"] = before
+
+
+def _cluster(workers: int, address: str | None, scratch: Path) -> Iterator[DaskCluster]:
     from dask.distributed import Client, LocalCluster
 
-    scratch.mkdir(parents=True, exist_ok=True)
-    os.environ["DASK_TEMPORARY_DIRECTORY"] = str(scratch)
-    dask.config.set({"temporary-directory": str(scratch)})
     if address:
         try:
             client = Client(address, timeout="10s")
@@ -197,6 +222,7 @@ def dask_cluster(workers: int, address: str | None, scratch: Path) -> Iterator[D
         dashboard_address="127.0.0.1:0",
         local_directory=str(scratch),
         silence_logs=logging.WARNING,
+        death_timeout=WORKER_START_TIMEOUT_S,  # a worker process that cannot reach the scheduler gives up
         # each worker's torch gets its share of the cores: N processes x all cores thrash on a small machine
         env={"SPOTTER_TORCH_THREADS": os.environ.get("SPOTTER_TORCH_THREADS", str(max(1, _cores() // workers)))},
     )
@@ -223,9 +249,10 @@ def close_local_cluster(cluster: Any, timeout_s: float = CLUSTER_CLOSE_TIMEOUT_S
     try:
         cluster.sync(close_workers)
     finally:
-        cluster.close()
+        cluster.close(timeout=timeout_s)
 
 
 def scratch_dir(root: Path) -> Path:
-    """Dask's scratch folder: under the system temp dir, named after the catalog (keeps the catalog clean)."""
+    """Where builds of this catalog keep Dask's scratch space (each cluster in a folder of its own inside):
+    under the system temp dir, named after the catalog (keeps the catalog clean)."""
     return Path(tempfile.gettempdir()) / f"spotter-dask-{Path(root).resolve().name}"

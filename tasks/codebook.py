@@ -7,6 +7,7 @@ trained (on a Dask worker), stored as codebooks/<id>.npz and appended to the reg
 from __future__ import annotations
 
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +19,10 @@ from spotter.config import SpotterConfig
 from spotter.imagery.base import FetchError, Viewpoint
 from spotter.region import RegionSpec, load_map, make_region_provider
 from spotter.tasks.build import viewpoints_to_params
+
+# Training fetches and extracts `codebook_images` crops (48 by default: a minute or two); a worker that never
+# answers fails the build with this bound instead of hanging it.
+CODEBOOK_TIMEOUT_S = 1800.0
 
 
 def sample_viewpoints(groups: dict[str, list[Viewpoint]], count: int) -> list[Viewpoint]:
@@ -81,7 +86,16 @@ def ensure_codebook(
         ).exists():
             return past["id"], history
     sample = viewpoints_to_params(sample_viewpoints(groups, cfg.global_desc.codebook_images))
-    codebook_id = train_codebook_task.submit(sample, region.to_dict(), cat.location, cfg.to_dict()).result()
+    future = train_codebook_task.submit(sample, region.to_dict(), cat.location, cfg.to_dict())
+    start = time.monotonic()
+    try:
+        codebook_id = future.result(timeout=CODEBOOK_TIMEOUT_S)
+    except TimeoutError:
+        if time.monotonic() - start < CODEBOOK_TIMEOUT_S:
+            raise  # the task's own error after its retries, not the wait
+        raise TimeoutError(
+            f"codebook training for region '{region.name}' did not finish in {CODEBOOK_TIMEOUT_S:g} s"
+        ) from None
     history.append(
         {
             "id": codebook_id,

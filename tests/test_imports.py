@@ -171,6 +171,10 @@ importlib.import_module(sys.argv[1])
 @pytest.mark.parametrize("module", DEVICE_RUNTIME)
 def test_device_runtime_imports_with_the_pipeline_stack_blocked(module):
     res = subprocess.run(
-        [sys.executable, "-c", BLOCKER, module, ",".join(BLOCKED)], cwd=ROOT, capture_output=True, text=True
+        [sys.executable, "-c", BLOCKER, module, ",".join(BLOCKED)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=240,
     )
     assert res.returncode == 0, res.stderr.strip().splitlines()[-1]

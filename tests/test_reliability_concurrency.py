@@ -49,9 +49,15 @@ def test_two_builds_publishing_to_one_catalog_at_once(tmp_path):
         procs[region] = (subprocess.Popen(cmd, env=env, stdout=out, stderr=err), out, err)
     summaries = {}
     for region, (proc, out, err) in procs.items():
-        proc.wait(900)
-        out.close()
-        err.close()
+        try:
+            proc.wait(900)
+        except subprocess.TimeoutExpired:
+            for other, _, _ in procs.values():
+                other.kill()
+            raise AssertionError(f"the {region} build did not finish in 900 s: {err.name}") from None
+        finally:
+            out.close()
+            err.close()
         stderr = (tmp_path / f"{region}.err").read_text()
         assert proc.returncode == 0, stderr[-2000:]
         # what the user sees of a successful build: progress and INFO lines, no traceback, no ERROR line (the

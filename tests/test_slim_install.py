@@ -20,7 +20,7 @@ pytestmark = pytest.mark.slow
 
 
 def _run(*cmd, cwd=None) -> subprocess.CompletedProcess:
-    res = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, cwd=cwd)
+    res = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, cwd=cwd, timeout=540)
     assert res.returncode == 0, f"{' '.join(map(str, cmd))} exited {res.returncode}: {res.stderr[-2000:]}"
     return res
 

@@ -208,7 +208,9 @@ def test_crash_mid_write_leaves_no_visible_tile(tmp_path):
     import pathlib
 
     root = pathlib.Path(__file__).resolve().parents[1]
-    proc = subprocess.run([sys.executable, "-c", CRASH_SCRIPT, str(tmp_path)], cwd=root, capture_output=True)
+    proc = subprocess.run(
+        [sys.executable, "-c", CRASH_SCRIPT, str(tmp_path)], cwd=root, capture_output=True, timeout=240
+    )
     assert proc.returncode == 3, proc.stderr.decode()
     assert not list(tmp_path.glob("*.zarr.zip"))
     leftovers = [p.name for p in tmp_path.iterdir()]
