@@ -15,7 +15,7 @@ from prefect import flow, get_run_logger
 from prefect.states import Cancelled
 
 from spotter.catalog.folder import Catalog
-from spotter.catalog.stale import find_stale_tiles, region_config
+from spotter.catalog.stale import find_stale_tiles, provider_newer_imagery, region_config
 from spotter.flows.build_region import build_region, task_runner
 from spotter.flows.runtime import RefreshBusy, catalog_from_env, dask_cluster, refresh_lock, scratch_dir
 
@@ -41,6 +41,7 @@ def refresh_stale(
     newer_imagery: dict[str, str] | None = None,
     dask_address: str | None = None,
     workers: int = 2,
+    ask_imagery: bool = False,
 ) -> dict[str, Any]:
     """Rebuild exactly the stale tiles, region by region; returns {stale: {tile: reasons}, builds: [...]}.
 
@@ -50,12 +51,16 @@ def refresh_stale(
     cluster starts; otherwise the tiles run on `dask_address` or on a local cluster bound to 127.0.0.1 on free
     ports (dashboard included). However the run ends (done, failed, cancelled, killed by SIGTERM), the
     cluster is closed first and then the staging files this run wrote and did not publish are removed.
+    `ask_imagery` asks each region's imagery provider which tiles have newer imagery (a scheduled refresh's
+    way to follow new captures; `spotter refresh --ask-imagery` asks before any server starts instead).
     """
     logger = get_run_logger()
     cat = Catalog.open(catalog_from_env(catalog_dir))
     started = time.time() - 1.0  # file mtimes have coarse resolution on some filesystems
     try:
         with refresh_lock(cat.root):
+            if ask_imagery:  # the provider's answer, with any dates the caller gave on top
+                newer_imagery = {**provider_newer_imagery(cat.location, config_path), **(newer_imagery or {})}
             stale = find_stale_tiles(cat.location, max_age_days, config_path, newer_imagery)
             logger.info("%d stale tiles", len(stale))
             builds: list[dict[str, Any]] = []
