@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 import shapely
 
@@ -18,6 +20,8 @@ def tile_polygon(tile_id: str) -> shapely.Polygon:
     return shapely.Polygon(np.column_stack([lon, lat]))
 
 
+@lru_cache(maxsize=1 << 16)
 def tile_polygon_wkb(tile_id: str) -> bytes:
-    """WKB of `tile_polygon`, the form stored in GeoParquet."""
+    """WKB of `tile_polygon`, the form stored in GeoParquet (cached: a tile id always has the same polygon,
+    and every read of the manifest derives each record's geometry from its id)."""
     return shapely.to_wkb(tile_polygon(tile_id))
