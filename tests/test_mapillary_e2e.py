@@ -2,7 +2,7 @@
 of a simulated region localizes a sequence, and a provider-driven refresh (`spotter refresh --ask-imagery`)
 rebuilds exactly the tile whose area got newer imagery.
 
-Kept small for CI: about 180 m of central Helsinki (3 tiles, 88 planned viewpoints), one 6 s sequence, one
+Kept small for CI: about 180 m of central Helsinki (3 tiles, 88 planned viewpoints), one 4 s sequence at 640x360, one
 Dask worker. The world is the ideal one (`--map-error none`), like issue 7's localizer targets; the emulator's
 honesty about reported poses in the `typical` world is tested in tests/test_imagery_mapillary.py.
 """
@@ -35,7 +35,8 @@ def test_mapillary_build_localizes_a_sequence_and_refresh_rebuilds_the_recapture
     _ok(
         run_cli("sim", "city", "--layout", "helsinki", "--bbox", BOX, "--map-error", "none", "--seed", 0, "--out", city)
     )
-    _ok(run_cli("sim", "sequences", "--city", city, "--count", 1, "--seconds", 6, "--seed", 1, "--out", seqs))
+    shape = ("--width", 640, "--height", 360)  # what the localizer works at: a quarter of the default's rendering
+    _ok(run_cli("sim", "sequences", "--city", city, "--count", 1, "--seconds", 4, "--seed", 1, *shape, "--out", seqs))
     seq = seqs / "seq_000"
     world = MapillaryWorld(StreetViewSim(load_region(str(city)), seed=0), width=640, height=480)
     with serve_mapillary(world) as server:
@@ -54,7 +55,7 @@ def test_mapillary_build_localizes_a_sequence_and_refresh_rebuilds_the_recapture
         traj = tmp_path / "traj.csv"
         _ok(run_cli("localize", "--db", cat, "--sequence", seq, "--mode", "gps", "--out", traj))
         scores = json.loads(_ok(run_cli("evaluate", "--pred", traj, "--gt", seq / "gt.csv", "--json")).out)
-        assert scores["frames"] == 30 and scores["r5"] >= 0.5, scores
+        assert scores["frames"] == 20 and scores["r5"] >= 0.5, scores
 
         # a new capture run over one tile's area: the provider is asked once per tile, and only that tile is rebuilt
         tid = tiles[0]
