@@ -281,7 +281,7 @@ def test_two_workers_stay_within_one_shared_rate(world, tmp_path):
     assert _busiest_second(separate) >= 14
 
 
-def test_the_mapillary_factory_shares_its_limiter_through_the_cache_folder(tmp_path, monkeypatch):
+def test_the_factories_share_their_limiter_through_the_cache_folder(tmp_path, monkeypatch):
     monkeypatch.setenv("SPOTTER_MAPILLARY_TOKEN", TOKEN)
     a = make_provider("mapillary", epsg=32631, cache_dir=tmp_path, cfg=CFG)
     b = make_provider("mapillary", epsg=32631, cache_dir=tmp_path, cfg=CFG)
@@ -289,6 +289,10 @@ def test_the_mapillary_factory_shares_its_limiter_through_the_cache_folder(tmp_p
         "rate-mapillary.bucket"
     )
     assert Path(a._limiter.path).parent == tmp_path
+    monkeypatch.setenv("SPOTTER_GSV_KEY", "AIza-shared-rate")  # Street View's rate is shared the same way
+    gsv = make_provider("gsv", epsg=32631, cache_dir=tmp_path, cfg=CFG)
+    assert isinstance(gsv._bucket, SharedTokenBucket) and gsv._bucket.path == tmp_path / "rate-gsv.bucket"
+    assert not isinstance(make_provider("gsv", epsg=32631, cfg=CFG)._bucket, SharedTokenBucket)  # no cache folder
 
 
 def test_street_view_is_asked_with_fresh_metadata_per_sample_location(world, tmp_path):
