@@ -21,7 +21,6 @@ import http.server
 import json
 import os
 import re
-import threading
 from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -45,6 +44,7 @@ from tuf.api.serialization.json import JSONSerializer
 from spotter.catalog.lock import file_lock
 from spotter.errors import InputError
 from spotter.fileio import atomic_write_bytes, sha256_file
+from spotter.httpserve import serve_in_thread
 from spotter.tiles.layout import RECORDS_JSON, CatalogLayout, codebook_relpath, tile_relpath
 
 TUF_DIR = "tuf"
@@ -393,16 +393,5 @@ def serve_repository(catalog_dir: str | Path, host: str = "127.0.0.1", port: int
     def handler(*args: Any, **kwargs: Any) -> _Handler:
         return _Handler(*args, directory=str(root_dir), **kwargs)
 
-    try:
-        server = http.server.ThreadingHTTPServer((host, port), handler)
-    except OSError as exc:
-        raise InputError(f"cannot serve on {host}:{port}: {exc.strerror or exc}") from None
-    server.daemon_threads = True
-    thread = threading.Thread(target=server.serve_forever, name="spotter-serve", daemon=True)
-    thread.start()
-    try:
-        yield f"http://{host}:{server.server_address[1]}/"
-    finally:
-        server.shutdown()
-        server.server_close()
-        thread.join()
+    with serve_in_thread(handler, host, port, "spotter-serve") as bound:
+        yield f"http://{host}:{bound}/"

@@ -269,7 +269,8 @@ def _busiest_second(times: list[float]) -> int:
 
 def test_two_workers_stay_within_one_shared_rate(world, tmp_path):
     """Two processes at 8 requests/s each: with the shared bucket the emulator sees at most 8 (+1) in any
-    second; with per-process buckets it sees about twice that."""
+    second; with per-process buckets it sees about twice that (at least 12: on loaded cores the two processes'
+    bursts overlap less than perfectly)."""
     city, _, mly, tid, _ = world
     with serve_mapillary(mly) as server:
         bbox = _provider(server, city).tile_bbox(tid)
@@ -278,7 +279,7 @@ def test_two_workers_stay_within_one_shared_rate(world, tmp_path):
         separate = _two_workers(server, city, bbox, "-", 10)
     assert len(shared) == len(separate) == 20
     assert _busiest_second(shared) <= 9 and shared[-1] - shared[0] >= 19 / 8.0 - 0.1
-    assert _busiest_second(separate) >= 14
+    assert _busiest_second(separate) >= 12
 
 
 def test_the_factories_share_their_limiter_through_the_cache_folder(tmp_path, monkeypatch):

@@ -22,7 +22,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import BaseHTTPRequestHandler
 from urllib.parse import parse_qs, urlencode, urlparse
 
 import cv2
@@ -32,6 +32,7 @@ from shapely.geometry import Point
 
 from spotter.camera import Camera, Intrinsics, Pose
 from spotter.errors import InputError
+from spotter.httpserve import serve_in_thread
 from spotter.sim.capture import Pano, StreetViewSim
 from spotter.sim.server import Faults, RequestRecord
 
@@ -403,15 +404,6 @@ def serve_mapillary(
     if host not in ("127.0.0.1", "localhost", "::1"):
         raise InputError(f"the simulator serves on loopback only, not {host}")
     info = MapillaryServer("", 0, world)
-    httpd = ThreadingHTTPServer((host, port), _make_handler(info, faults or Faults(), paginate))
-    httpd.daemon_threads = True
-    info.port = httpd.server_address[1]
-    info.url = f"http://{host}:{info.port}"
-    thread = threading.Thread(target=httpd.serve_forever, name="sim-mapillary", daemon=True)
-    thread.start()
-    try:
+    with serve_in_thread(_make_handler(info, faults or Faults(), paginate), host, port, "sim-mapillary") as bound:
+        info.port, info.url = bound, f"http://{host}:{bound}"
         yield info
-    finally:
-        httpd.shutdown()
-        httpd.server_close()
-        thread.join(timeout=5)

@@ -14,7 +14,7 @@ from collections import deque
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import BaseHTTPRequestHandler
 from urllib.parse import parse_qs, urlparse
 
 import cv2
@@ -22,6 +22,7 @@ import numpy as np
 
 from spotter.errors import InputError
 from spotter.geo import Projector
+from spotter.httpserve import serve_in_thread
 from spotter.sim.capture import StreetViewSim
 
 METADATA_PATH = "/maps/api/streetview/metadata"
@@ -204,15 +205,6 @@ def serve_streetview(
         raise InputError(f"the simulator serves on loopback only, not {host}")
     server_info = StreetViewServer("", 0)
     state = _State(sim, faults or Faults(), server_info)
-    httpd = ThreadingHTTPServer((host, port), _make_handler(state))
-    httpd.daemon_threads = True
-    server_info.port = httpd.server_address[1]
-    server_info.url = f"http://{host}:{server_info.port}"
-    thread = threading.Thread(target=httpd.serve_forever, name="sim-streetview", daemon=True)
-    thread.start()
-    try:
+    with serve_in_thread(_make_handler(state), host, port, "sim-streetview") as bound:
+        server_info.port, server_info.url = bound, f"http://{host}:{bound}"
         yield server_info
-    finally:
-        httpd.shutdown()
-        httpd.server_close()
-        thread.join(timeout=5)
