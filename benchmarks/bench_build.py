@@ -1,8 +1,9 @@
 """Build throughput on this machine: tiles/min and viewpoints/s of `build_region` with 1 and 2 Dask workers.
 
 Not a test. Each run builds the same small simulator region into a fresh catalog (the codebook is trained
-once beforehand and reused, so only the per-tile work is timed) and prints a JSON line per worker count
-and the speed-up. Run: .venv/bin/python benchmarks/bench_build.py [--region eixample] [--workers 1 2]
+once beforehand and reused, so only the per-tile work is timed), prints a JSON line per worker count and the
+speed-up, and writes them with the machine and the load average to --out (docs/bench/build.json).
+Run: .venv/bin/python benchmarks/bench_build.py [--region eixample] [--workers 1 2] [--out docs/bench/build.json]
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from spotter.bench.machine import write_raw_report
 from spotter.catalog.folder import Catalog
 from spotter.config import SpotterConfig
 from spotter.flows.run import run_build
@@ -66,6 +68,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--region", default="eixample")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--out", type=Path, default=Path("docs/bench/build.json"))
     args = parser.parse_args()
     spec = RegionSpec.make(args.region, None, None, "sim")
     cfg = SpotterConfig().override(BENCH_CONFIG)
@@ -79,9 +82,11 @@ def main() -> None:
         results = [timed_build(spec, cfg, seed, w) for w in args.workers]
     for r in results:
         print(json.dumps(r))
-    if len(results) > 1:
-        base = results[0]["viewpoints_per_s"]
-        print(json.dumps({"speedup": {r["workers"]: round(r["viewpoints_per_s"] / base, 2) for r in results}}))
+    base = results[0]["viewpoints_per_s"]
+    speedup = {str(r["workers"]): round(r["viewpoints_per_s"] / base, 2) for r in results}
+    print(json.dumps({"speedup": speedup}))
+    command = f"python benchmarks/bench_build.py --region {args.region} --workers {' '.join(map(str, args.workers))}"
+    write_raw_report(args.out, command, {"config": BENCH_CONFIG, "runs": results, "speedup": speedup})
 
 
 if __name__ == "__main__":
