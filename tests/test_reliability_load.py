@@ -135,6 +135,7 @@ def write_long_sequence(walk: Path, out: Path, n: int) -> np.ndarray:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # includes the module's database build; ~6 CPU-minutes, 20 wall-minutes at load 15
 def test_ten_thousand_real_frames_localized_with_flat_memory_and_a_bounded_tile_cache(world, monkeypatch):
     seq = world["root"] / "long"
     order = write_long_sequence(world["walk"], seq, N_FRAMES)
