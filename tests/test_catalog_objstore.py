@@ -281,3 +281,25 @@ def test_spotter_build_then_refresh_into_s3_beside_a_second_writer(s3, tmp_path)
     assert cat.version == n and sorted(h["version"] for h in cat.info()["history"]) == list(range(1, n + 1))
     assert all(recs[t].version > len(built) for t in built) and cat.verify() == []
     assert not (tmp_path / "s3:").exists()
+
+
+def test_a_file_url_catalog_publishes_and_reads_like_s3(tmp_path, monkeypatch):
+    """file:// goes through obstore's local store: the same manifests, switches and device reader as s3://."""
+    pytest.importorskip("obstore")
+    monkeypatch.setenv("SPOTTER_WORK_DIR", str(tmp_path / "work"))
+    url = f"file://{tmp_path / 'cat'}"
+    cat = Catalog.create(url)
+    assert cat.is_remote and cat.version == 0
+    ctx = multiprocessing.get_context("spawn")
+    procs = [ctx.Process(target=_publisher, args=(url, w, 3)) for w in range(2)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(120)
+        assert p.exitcode == 0
+    cat = Catalog.open(url)
+    assert cat.version == 6 and sorted(r.version for r in cat.records()) == list(range(1, 7))
+    assert cat.verify() == []
+    assert sorted(p.name for p in (tmp_path / "cat" / "manifests").iterdir())[-1] == "0000000006.json"
+    src = CatalogDirSource(url)
+    assert src.version == 6 and len(src.tile_ids()) == 6
