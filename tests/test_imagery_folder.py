@@ -164,14 +164,14 @@ def test_registry_builds_providers_by_spec(tmp_path):
     from spotter.config import SpotterConfig
     from spotter.imagery import PROVIDERS, make_provider
 
-    assert PROVIDERS.names() == ("sim", "gsv", "folder")
+    assert PROVIDERS.names() == ("sim", "gsv", "mapillary", "folder")
     root = _write_folder(tmp_path / "p")
     cfg = SpotterConfig().override({"tiles": {"size_m": 100.0}})
     prov = make_provider(f"folder:{root}", cfg=cfg)
     assert isinstance(prov, FolderProvider) and prov.tile_size_m == 100.0
     assert make_provider(f"folder:{root}", epsg=EPSG).epsg == EPSG
     cases = {
-        "street": "unknown imagery backend 'street' (choose from sim, gsv, folder)",
+        "street": "unknown imagery backend 'street' (choose from sim, gsv, mapillary, folder)",
         "gsv:x": "imagery backend 'gsv' takes no option 'path' (it takes: none)",
         "folder:": "imagery 'folder' needs a path: folder:PATH",
         "sim": "imagery 'sim' needs a simulated city (use --region, not --osm)",
