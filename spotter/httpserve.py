@@ -27,3 +27,15 @@ def serve_in_thread(handler: Callable[..., BaseHTTPRequestHandler], host: str, p
         httpd.shutdown()
         httpd.server_close()
         thread.join(timeout=5)
+
+
+def send_body(handler: BaseHTTPRequestHandler, status: int, content_type: str, body: bytes) -> None:
+    """Answer with `body`; a client that hung up mid-answer is its own problem, not the server's."""
+    handler.send_response(status)
+    handler.send_header("Content-Type", content_type)
+    handler.send_header("Content-Length", str(len(body)))
+    handler.end_headers()
+    try:
+        handler.wfile.write(body)
+    except (BrokenPipeError, ConnectionResetError):
+        pass

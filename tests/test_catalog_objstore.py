@@ -151,16 +151,21 @@ def _publisher(url: str, worker: int, n: int, after_version: int = 0) -> None:
         cat.publish([stage(cat, make_tile(tid, seed=k), region=f"w{worker}", token=f"{worker}-{k}")])
 
 
-def test_two_processes_publishing_into_s3_at_once_lose_no_record(s3):
-    url = s3("two")
-    Catalog.create(url)
+def _publish_from_two_processes(url: str, n: int) -> None:
+    """Two spawned processes publish `n` tiles each into `url` at the same time; both must exit 0."""
     ctx = multiprocessing.get_context("spawn")
-    procs = [ctx.Process(target=_publisher, args=(url, w, 6)) for w in range(2)]
+    procs = [ctx.Process(target=_publisher, args=(url, w, n)) for w in range(2)]
     for p in procs:
         p.start()
     for p in procs:
         p.join(120)
         assert p.exitcode == 0
+
+
+def test_two_processes_publishing_into_s3_at_once_lose_no_record(s3):
+    url = s3("two")
+    Catalog.create(url)
+    _publish_from_two_processes(url, 6)
     cat = Catalog.open(url)
     assert len(cat.records()) == 12 and cat.version == 12
     assert sorted(r.version for r in cat.records()) == list(range(1, 13))  # no version taken twice
@@ -290,13 +295,7 @@ def test_a_file_url_catalog_publishes_and_reads_like_s3(tmp_path, monkeypatch):
     url = f"file://{tmp_path / 'cat'}"
     cat = Catalog.create(url)
     assert cat.is_remote and cat.version == 0
-    ctx = multiprocessing.get_context("spawn")
-    procs = [ctx.Process(target=_publisher, args=(url, w, 3)) for w in range(2)]
-    for p in procs:
-        p.start()
-    for p in procs:
-        p.join(120)
-        assert p.exitcode == 0
+    _publish_from_two_processes(url, 3)
     cat = Catalog.open(url)
     assert cat.version == 6 and sorted(r.version for r in cat.records()) == list(range(1, 7))
     assert cat.verify() == []

@@ -32,7 +32,7 @@ from shapely.geometry import Point
 
 from spotter.camera import Camera, Intrinsics, Pose
 from spotter.errors import InputError
-from spotter.httpserve import serve_in_thread
+from spotter.httpserve import send_body, serve_in_thread
 from spotter.sim.capture import Pano, StreetViewSim
 from spotter.sim.server import Faults, RequestRecord
 
@@ -309,14 +309,7 @@ def _make_handler(server: MapillaryServer, faults: Faults, paginate: bool) -> ty
                 server.log.append(RequestRecord(url.path, params, status, valid, arrived))
             if ctype == "image/jpeg" and faults.truncate_every and k % faults.truncate_every == 0:
                 body = body[: len(body) // 2]
-            self.send_response(status)
-            self.send_header("Content-Type", ctype)
-            self.send_header("Content-Length", str(len(body)))
-            self.end_headers()
-            try:
-                self.wfile.write(body)
-            except (BrokenPipeError, ConnectionResetError):
-                pass
+            send_body(self, status, ctype, body)
 
         def _answer(self, path: str, params: dict, authorised: bool, k: int, in_window: int) -> tuple[int, str, bytes]:
             if not authorised:

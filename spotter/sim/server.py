@@ -22,7 +22,7 @@ import numpy as np
 
 from spotter.errors import InputError
 from spotter.geo import Projector
-from spotter.httpserve import serve_in_thread
+from spotter.httpserve import send_body, serve_in_thread
 from spotter.sim.capture import StreetViewSim
 
 METADATA_PATH = "/maps/api/streetview/metadata"
@@ -110,14 +110,7 @@ def _make_handler(state: _State) -> type[BaseHTTPRequestHandler]:
                 state.server.log.append(RequestRecord(url.path, params, status, key_valid, time.time()))
             if ctype == "image/jpeg" and _every(f.truncate_every, k):
                 body = body[: len(body) // 2]  # a corrupt JPEG delivered in full: only decoding notices
-            self.send_response(status)
-            self.send_header("Content-Type", ctype)
-            self.send_header("Content-Length", str(len(body)))
-            self.end_headers()
-            try:
-                self.wfile.write(body)
-            except (BrokenPipeError, ConnectionResetError):
-                pass
+            send_body(self, status, ctype, body)
 
         def _answer(self, path: str, params: dict, key_valid: bool, k: int, in_window: int) -> tuple[int, str, bytes]:
             f = state.faults
