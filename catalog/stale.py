@@ -10,6 +10,7 @@ from typing import Any
 from spotter.catalog.folder import Catalog
 from spotter.catalog.records import TileRecord
 from spotter.config import SpotterConfig
+from spotter.errors import InputError
 from spotter.imagery.base import ImageryProvider, Viewpoint
 from spotter.region import RegionSpec, load_map, make_region_provider, region_viewpoints
 
@@ -67,6 +68,20 @@ def find_stale(
         if reasons:
             out.append(StaleTile(rec.tile_id, rec.region, reasons))
     return out
+
+
+def stale_by_region(stale: list[StaleTile], regions: dict[str, Any]) -> dict[str, list[str]]:
+    """Region name -> its stale tile ids, sorted; a stale tile of a region the catalog has no entry for is an
+    input error, since there is no spec or config to rebuild it from."""
+    out: dict[str, list[str]] = {}
+    for s in stale:
+        if s.region not in regions:
+            raise InputError(
+                f"tile {s.tile_id} is stale but its region {s.region!r} has no entry in the catalog "
+                "(nothing to rebuild it from): build the region again with `spotter build`"
+            )
+        out.setdefault(s.region, []).append(s.tile_id)
+    return {name: sorted(ids) for name, ids in sorted(out.items())}
 
 
 def region_config(entry: dict[str, Any], config_path: str | None) -> SpotterConfig:

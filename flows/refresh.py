@@ -15,7 +15,7 @@ from prefect import flow, get_run_logger
 from prefect.states import Cancelled
 
 from spotter.catalog.folder import Catalog
-from spotter.catalog.stale import find_stale_tiles, provider_newer_imagery, region_config
+from spotter.catalog.stale import find_stale_tiles, provider_newer_imagery, region_config, stale_by_region
 from spotter.flows.build_region import build_region, task_runner
 from spotter.flows.runtime import RefreshBusy, catalog_from_env, dask_cluster, refresh_lock, scratch_dir
 
@@ -67,14 +67,14 @@ def refresh_stale(
             if not stale:
                 return {"stale": {}, "builds": builds}
             regions = cat.info()["regions"]
+            by_region = stale_by_region(stale, regions)
             tiles = sorted(s.tile_id for s in stale)
             try:
                 with dask_cluster(workers, dask_address, scratch_dir(cat.root)) as cluster:
                     runner = task_runner(cluster.address, workers)
-                    for name in sorted({s.region for s in stale}):
+                    for name, only in by_region.items():
                         entry = regions[name]
                         cfg = region_config(entry, config_path)
-                        only = sorted(s.tile_id for s in stale if s.region == name)
                         flow_ = build_region.with_options(task_runner=runner)
                         builds.append(flow_(entry["spec"], cat.location, cfg.to_dict(), only))
             finally:

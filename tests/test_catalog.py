@@ -15,7 +15,7 @@ import shapely
 from spotter.catalog.folder import Catalog, StagedTile
 from spotter.catalog.geometry import tile_polygon
 from spotter.catalog.records import record_for_tile
-from spotter.catalog.stale import RegionExpectation, find_stale
+from spotter.catalog.stale import RegionExpectation, StaleTile, find_stale, stale_by_region
 from spotter.errors import InputError
 from spotter.fileio import sha256_file
 from spotter.geo import Projector, TileKey
@@ -296,3 +296,10 @@ def test_a_format_1_folder_is_migrated_to_manifests_on_open(tmp_path):
     assert cat.tile_path(TIDS[0]).name == f"{TIDS[0]}.{records[0].sha256}.zarr.zip"
     assert CatalogDirSource(root).read_tile(TIDS[1]).n_viewpoints == 2
     assert cat.publish([stage(cat, make_tile(TIDS[2]))]) == 3
+
+
+def test_stale_tiles_group_by_region_and_an_unknown_region_is_refused():
+    stale = [StaleTile("t2", "a", ["old"]), StaleTile("t1", "a", ["old"]), StaleTile("t3", "b", ["old"])]
+    assert stale_by_region(stale, {"a": {}, "b": {}}) == {"a": ["t1", "t2"], "b": ["t3"]}
+    with pytest.raises(InputError, match=r"^tile t3 is stale but its region 'b' has no entry in the catalog"):
+        stale_by_region(stale, {"a": {}})
