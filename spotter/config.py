@@ -156,6 +156,13 @@ class LocalizerConfig:
     # `confirm_window_s`, lies within v_max·Δt + `confirm_radius_m` of it (one look-alike facade is not enough)
     confirm_window_s: float = 3.0
     confirm_radius_m: float = 5.0
+    # GPS-free without a track (a start a user has, or a lost track): the search radius is 38·λ + k·σ of the
+    # acquisition prior, and a first PnP position farther than that from the prior is rejected
+    start_sigma_k: float = 3.0
+    # coverage floor (not in the paper): the search always reaches the nearest `coverage_places` viewpoint positions,
+    # and tiles are loaded at least `coverage_reach_m` around the centre so those are found (2x the 30 m spacing)
+    coverage_places: int = 2
+    coverage_reach_m: float = 60.0
 
 
 @dataclass(frozen=True)

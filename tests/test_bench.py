@@ -189,13 +189,30 @@ def test_smoke_suite_end_to_end_and_reused(run_cli, tmp_path):
     assert data["suite"] == "smoke" and data["world"] == "typical"
     assert {"cpu", "cores", "ram_gib", "torch_threads", "reference", "reference_ms"} <= set(data["machine"])
     assert data["machine"]["reference_ms"] > 0
-    assert set(data["methods"]) == {"SpotterGPS", "Spotter", "GPS only", "AnyLocGPS", "AnyLoc", "Odometry"}
+    assert set(data["methods"]) == {
+        "SpotterGPS",
+        "Spotter",
+        "Spotter (kidnapped)",
+        "GPS only",
+        "AnyLocGPS",
+        "AnyLoc",
+        "Odometry",
+    }
+    starts = {name: s.pop("start") for name, s in data["methods"].items() if "start" in s}
     for s in data["methods"].values():
         _check_scores(s)
+    # GPS-free Spotter starts from the sequence's first GPS fix with its σ (GPS_MEDIUM: 4 m), never the truth
+    assert set(starts) == {"Spotter", "Spotter (kidnapped)"}
+    assert starts["Spotter"]["kind"] == "first_gps_fix" and starts["Spotter"]["sigma_m"] == 4.0
+    assert 0.0 < starts["Spotter"]["offset_m"] < 40.0 and starts["Spotter"]["sequences"] == 1
+    assert starts["Spotter (kidnapped)"] == {"kind": "none", "sigma_m": None, "offset_m": None, "sequences": 1}
     gps = data["methods"]["SpotterGPS"]
     assert gps["fps"] > 0 and set(gps["ms_per_stage"]) == set(STAGES)
     assert sum(gps["ms_per_stage"].values()) == pytest.approx(gps["ms_per_frame"], rel=1e-3)
     assert set(data["gps_ablation"]) == {"0", "30"}
+    coarse = data["gps_ablation"]["30"].pop("Spotter")  # GPS-free from the σ = 30 m variant's first fix
+    assert coarse.pop("start")["sigma_m"] == 30.0
+    _check_scores(coarse)
     for per in data["gps_ablation"].values():
         assert set(per) == {"SpotterGPS", "GPS only", "AnyLocGPS"}
         for s in per.values():
@@ -208,7 +225,7 @@ def test_smoke_suite_end_to_end_and_reused(run_cli, tmp_path):
     assert err["points"] > 0 and 0.0 < err["median"] <= err["p90"]
     assert all(0.0 <= v < 1.0 for v in db["filtered_share"].values())
     md = (out / "results.md").read_text()
-    assert "Table III" in md and "Table IV" in md and "first ground-truth position" in md and "× reference" in md
+    assert "Table III" in md and "Table IV" in md and "first GPS fix" in md and "× reference" in md
 
     catalog = out / "worlds" / "typical" / "db" / "helsinki-tiny-xfeat"
     before = (json.loads((catalog / "catalog.json").read_text())["version"], (catalog / "catalog.parquet").read_bytes())
@@ -217,7 +234,8 @@ def test_smoke_suite_end_to_end_and_reused(run_cli, tmp_path):
     assert "database helsinki-tiny-xfeat: reused" in r2.err
     after = (json.loads((catalog / "catalog.json").read_text())["version"], (catalog / "catalog.parquet").read_bytes())
     assert after == before  # no rebuild: same catalog version and records
-    assert json.loads((out / "results.json").read_text())["methods"] == data["methods"]  # runs reused, not redone
+    again = json.loads((out / "results.json").read_text())["methods"]
+    assert {n: {k: v for k, v in s.items() if k != "start"} for n, s in again.items()} == data["methods"]  # reused
 
 
 def test_pooled_scores_give_time_per_frame_and_per_stage_from_the_trajectory(tmp_path):

@@ -14,9 +14,11 @@ import pytest
 from spotter.camera import Camera, Intrinsics, Pose
 from spotter.config import LocalizerConfig
 from spotter.geo import TileKey, tile_id
+from spotter.localize import retrieval
 from spotter.localize.engine import FrameInput, Localizer
+from spotter.localize.priors import AcquisitionPrior
 from spotter.localize.streetgraph import StreetGraph
-from spotter.localize.tilestore import TileStore
+from spotter.localize.tilestore import TileStore, ViewIndex
 from spotter.tiles.schema import TileData, TileGraph
 from spotter.vision.features.base import Features
 from spotter.vision.matching import MutualNearestNeighbour
@@ -208,7 +210,7 @@ def test_gps_mode_localizes_a_walk(world, tile):
         res = loc.process(FrameInput(str(k), t, img, gps))
         assert math.hypot(res.pnp_easting - C[0], res.pnp_northing - C[1]) < 0.5
         if k == 0:  # acquisition: the first PnP position waits for a second one that agrees with it
-            assert res.status == "unconfirmed" and res.easting is None, res
+            assert res.status == "unconfirmed" and (res.easting, res.northing) == gps[:2], res  # the fix meanwhile
             continue
         assert res.status == "localized", res
         errs.append(math.hypot(res.easting - C[0], res.northing - C[1]))
@@ -229,11 +231,11 @@ def test_gps_mode_statuses_for_frames_that_cannot_localize(world, tile):
     black = np.zeros((360, 640, 3), np.uint8)
     r = loc.process(FrameInput("1", 0.2, black, (truth[1][0], truth[1][1], 5.0)))
     assert r.status == "predicted_only"
-    assert r.easting is None and r.gps_easting == truth[1][0]  # no filter yet: no estimate, the fix is reported
+    assert r.easting == r.gps_easting == truth[1][0]  # no filter yet: the fix is the estimate
     far = loc.process(FrameInput("2", 0.4, frames[2][2], (E0 + 5000, N0, 5.0)))
     assert far.status == "no_candidates"
     pending = loc.process(FrameInput("3", 0.6, frames[2][2], (truth[2][0], truth[2][1], 5.0)))
-    assert pending.status == "unconfirmed" and pending.easting is None
+    assert pending.status == "unconfirmed" and pending.easting == truth[2][0]
     ok = loc.process(FrameInput("4", 0.8, frames[3][2], (truth[3][0], truth[3][1], 5.0)))
     assert ok.status == "localized"
     back = loc.process(FrameInput("5", 0.1, frames[1][2], (truth[1][0], truth[1][1], 5.0)))
@@ -260,15 +262,86 @@ def test_gate_rejects_a_gross_jump(world, tile):
     assert res.easting == pytest.approx(truth[2][0] + 1.4 * 0.2, abs=1.0)  # state kept (GPS-directed predict)
 
 
-def test_free_mode_from_known_start_follows_the_street(world, tile):
+def test_free_mode_from_a_start_follows_the_street(world, tile):
     replay = Replay()
     frames, truth = walk(world, replay, 10)
-    loc = make_localizer(tile, replay, "free", start=(truth[0][0] + 8.0, truth[0][1] - 5.0))
+    start = AcquisitionPrior(truth[0][0] + 8.0, truth[0][1] - 5.0, 10.0)
+    loc = make_localizer(tile, replay, "free", start=start)
     for (k, t, img), C in zip(frames, truth, strict=True):
         res = loc.process(FrameInput(str(k), t, img, None, (1.4 * 0.2, 0.0)))
-        assert res.status == "localized"
         assert math.hypot(res.pnp_easting - C[0], res.pnp_northing - C[1]) < 0.5
+        if k == 0:  # the start is a prior, not a position: the first PnP one waits for confirmation
+            assert res.status == "unconfirmed" and (res.easting, res.northing) == (start.easting, start.northing)
+            continue
+        assert res.status == "localized"
     assert math.hypot(res.easting - truth[-1][0], res.northing - truth[-1][1]) < 1.5
+
+
+@pytest.mark.parametrize("offset", [(35.0, 0.0), (-30.0, 5.0), (45.0, -6.0)])
+def test_free_mode_locks_on_from_a_coarse_start(world, tile, offset):
+    """A start 30-45 m off with σ 30 m: the window 38·λ + 3σ reaches the true place (the paper's 38 m did not
+    with the old start-as-filter-state, whose jump gate of 22 m then rejected the true position)."""
+    replay = Replay()
+    frames, truth = walk(world, replay, 6)
+    loc = make_localizer(
+        tile, replay, "free", start=AcquisitionPrior(truth[0][0] + offset[0], truth[0][1] + offset[1], 30.0)
+    )
+    out = [loc.process(FrameInput(str(k), t, img, None)) for k, t, img in frames]
+    statuses, res = [r.status for r in out], out[-1]
+    assert statuses[:2] == ["unconfirmed", "localized"] and set(statuses[2:]) == {"localized"}
+    assert math.hypot(res.easting - truth[-1][0], res.northing - truth[-1][1]) < 1.0
+
+
+def test_free_mode_start_window_gates_then_widens(world, tile):
+    """A confident start (σ 2 m) 60 m from the camera: PnP positions beyond 38·λ + 3σ are rejected while the start
+    is held as the estimate; each failure widens λ (×1.3) until the window reaches the true place and locks on."""
+    replay = Replay()
+    frames, truth = walk(world, replay, 4)
+    start = AcquisitionPrior(truth[0][0] + 60.0, truth[0][1], 2.0)
+    loc = make_localizer(tile, replay, "free", start=start)
+    out = [loc.process(FrameInput(str(k), t, img, None)) for k, t, img in frames]
+    assert [r.status for r in out] == ["rejected_by_gate", "rejected_by_gate", "unconfirmed", "localized"]
+    assert all((r.easting, r.northing) == (start.easting, start.northing) for r in out[:3])
+    assert math.hypot(out[-1].easting - truth[-1][0], out[-1].northing - truth[-1][1]) < 1.0
+
+
+def test_coverage_floor_reaches_the_nearest_viewpoints():
+    """Viewpoints every 30 m, a query 15 m from each neighbour: a 7.5 m radius (15·λ at λ = 0.5, σ 0) widens to
+    reach the two nearest positions; a wide radius is kept; unusable viewpoints do not count."""
+    east = np.repeat(np.arange(0.0, 151.0, 30.0), 4)  # 6 positions x 4 headings
+    n = len(east)
+    index = ViewIndex(
+        [],
+        np.zeros(n, int),
+        np.arange(n),
+        east,
+        np.zeros(n),
+        np.tile([0, 90, 180, 270.0], 6),
+        np.zeros((n, 4), np.float32),
+        np.full(n, 100),
+    )
+    usable = np.ones(n, bool)
+    centre = np.array([75.0, 0.0])
+    r = retrieval.covering_radius(index, usable, centre, 7.5, 2)
+    assert r == pytest.approx(15.0)
+    assert set(east[retrieval.spatial_mask(index, centre, r)]) == {60.0, 90.0}
+    assert retrieval.covering_radius(index, usable, centre, 50.0, 2) == 50.0
+    usable[east == 90.0] = False
+    assert retrieval.covering_radius(index, usable, centre, 7.5, 2) == pytest.approx(45.0)  # 60 and 120 m
+    assert retrieval.covering_radius(index, usable, centre, 7.5, 0) == 7.5
+
+
+@pytest.mark.parametrize("places, status", [(0, "no_candidates"), (2, "unconfirmed")])
+def test_gps_mode_at_the_smallest_radius_still_has_candidates(world, tile, places, status):
+    """σ = 0 GPS and a radius of 4·λ m shorter than the 15 m viewpoint spacing: without the floor the frame has no
+    candidate at all."""
+    replay = Replay()
+    frames, truth = walk(world, replay, 1)
+    cfg = LocalizerConfig(radius_gps_m=4.0, lambda_init=0.5, coverage_places=places)
+    loc = make_localizer(tile, replay, "gps", cfg=cfg)
+    C = truth[0] + (7.0, 0.0, 0.0)  # 30 + 7 m: 7.6 m from the viewpoints at 30 m and 45 m
+    res = loc.process(FrameInput("0", 0.0, frames[0][2], (C[0], C[1], 0.0)))
+    assert res.status == status
 
 
 def test_free_mode_cold_start_by_global_retrieval(world, tile):

@@ -292,12 +292,12 @@ def test_gps_gate_uses_the_tighter_of_fix_and_filter_sigma():
     kf = KalmanFilter2D(np.zeros(2), 3.0)
     eng = SimpleNamespace(mode="gps", cfg=CFG, kf=kf)
     prev = np.array([1.0, 2.0])
-    ref, tau = Localizer._gate_reference(eng, prev, (0.0, 0.0, 30.0), GpsMotion(None, 1.0), 0.2, 0.2)
+    ref, tau = Localizer._gate_reference(eng, prev, (0.0, 0.0, 30.0), GpsMotion(None, 1.0), 0.2, 0.2, None)
     assert ref is prev and tau == pytest.approx(3.0 + 1.5 * 0.2 + 22.0)  # σ_KF 3 m < σ_GPS 30 m
-    _, tau0 = Localizer._gate_reference(eng, prev, (0.0, 0.0, 0.0), GpsMotion(None, 1.0), 0.2, 0.2)
+    _, tau0 = Localizer._gate_reference(eng, prev, (0.0, 0.0, 0.0), GpsMotion(None, 1.0), 0.2, 0.2, None)
     assert tau0 == pytest.approx(0.0 + 0.3 + 22.0)  # a perfect fix
     eng.kf = None
-    ref, tau = Localizer._gate_reference(eng, None, (5.0, 6.0, 30.0), GpsMotion(None, None), 0.2, 0.2)
+    ref, tau = Localizer._gate_reference(eng, None, (5.0, 6.0, 30.0), GpsMotion(None, None), 0.2, 0.2, None)
     assert ref.tolist() == [5.0, 6.0] and tau == pytest.approx(30.0 + 2.5 * 0.2 + 22.0)
 
 

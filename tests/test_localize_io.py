@@ -144,8 +144,35 @@ def test_localize_cli_rejects_bad_input_in_one_line(tmp_path, run_cli):
     assert r.code == 2 and "--mode must be one of gps, free, got 'fly'" in r.err
     r = run_cli("localize", "--db", tmp_path, "--sequence", seq, "--out", tmp_path / "t.txt")
     assert r.code == 2 and "--out must be a .csv file" in r.err
-    r = run_cli("localize", "--db", tmp_path, "--sequence", seq, "--out", out, "--start", "north")
-    assert r.code == 2 and "expected LAT,LON in degrees, got 'north'" in r.err
+    free = ("localize", "--db", tmp_path, "--sequence", seq, "--out", out, "--mode", "free")
+    r = run_cli(*free, "--start", "north")
+    assert r.code == 2 and "--start expects LAT,LON[,SIGMA_M] or 'none', got 'north'" in r.err
+    r = run_cli(*free, "--start", "41.39,2.16,-3")
+    assert r.code == 2 and "--start SIGMA_M must be >= 0, got -3" in r.err
+    r = run_cli(*free, "--start", "41.39,2.16,far")
+    assert r.code == 2 and "--start SIGMA_M must be a number of metres, got 'far'" in r.err
+    r = run_cli("localize", "--db", tmp_path, "--sequence", seq, "--out", out, "--start", "41.39,2.16")
+    assert r.code == 2 and "--start applies to --mode free" in r.err
     r = run_cli("localize", "--db", tmp_path, "--sequence", tmp_path / "noseq", "--out", out)
     assert r.code == 2 and "sequence folder not found" in r.err
     assert not out.exists()
+
+
+def test_start_defaults_to_the_first_gps_fix_and_never_the_ground_truth(tmp_path):
+    from spotter.localize.start import DEFAULT_SIGMA_M, parse_start, resolve_start
+
+    rows = ["0,0.0,frames/0000.png,,,,,", "1,0.2,frames/0001.png,41.39,2.16,7.5,,", *GOOD[2:]]
+    seq = read_sequence(make_sequence(tmp_path / "late", rows))
+    (tmp_path / "late" / "gt.csv").write_text("frame,t,lat,lon\n0,0.0,41.5,2.5\n")  # read by nobody
+    start = resolve_start(parse_start(None), seq)
+    assert (start.kind, start.lat, start.lon, start.sigma_m, start.t) == ("first_gps_fix", 41.39, 2.16, 7.5, 0.2)
+    prior = start.prior(32631)
+    assert prior.sigma_m == 7.5 and prior.t == 0.2 and prior.sigma_at(0.0, 2.5) == pytest.approx(8.0)
+    no_gps = read_sequence(make_sequence(tmp_path / "nogps", ["0,0.0,frames/0000.png"], header="frame,t,image"))
+    assert resolve_start(parse_start(None), no_gps).kind == "none"
+    kidnapped = resolve_start(parse_start(" None "), seq)
+    assert kidnapped.kind == "none" and kidnapped.prior(32631) is None
+    given = resolve_start(parse_start("41.4,2.17"), seq)
+    assert (given.kind, given.lat, given.sigma_m, given.t) == ("given", 41.4, DEFAULT_SIGMA_M, None)
+    assert parse_start("41.4,2.17,30").sigma_m == 30.0
+    assert given.prior(32631).anchored(1.5).t == 1.5

@@ -79,7 +79,7 @@ class QueryDescriptors:
 
 def describe_queries(store: TileStore, seq: Sequence, cfg: SpotterConfig) -> QueryDescriptors:
     """Query features and global descriptor per frame, with the extractor and codebook the database was built with."""
-    loc = build_localizer(store, seq, "gps", cfg, None)
+    loc = build_localizer(store, seq, "gps", cfg)
     frames, descs, ms = [], [], []
     for fin in frame_inputs(seq, store.epsg, loc.K):
         tic = time.perf_counter()

@@ -10,12 +10,17 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 from spotter.bench import baselines
 from spotter.config import SpotterConfig
+from spotter.geo import Projector, utm_epsg_for
 from spotter.localize.engine import FrameResult
 from spotter.localize.run import localize_sequence
 from spotter.localize.sequence import GroundTruthPose, Sequence, read_ground_truth, read_sequence
+from spotter.localize.start import DEFAULT, KIDNAPPED, Start, resolve_start
 from spotter.localize.tilestore import TileStore, open_source
 
 
@@ -46,13 +51,20 @@ class RunInputs:
 
 @dataclass(frozen=True)
 class MethodSpec:
-    """A method: its runner, the feature backend of the database it needs, and whether it depends on GPS."""
+    """A method: its runner, the feature backend of the database it needs, and whether it depends on GPS.
+
+    `start` is a GPS-free method's start (spotter.localize.start: DEFAULT is the first GPS fix with its σ, KIDNAPPED
+    none); such a method with `coarse_start` also runs on the suite's largest GPS-σ variant, whose first fix is a
+    coarse start (σ 30 m in the quick and paper suites).
+    """
 
     name: str
     run: Callable[[RunInputs], list[FrameResult]]
     backend: str
     uses_gps: bool
     note: str
+    start: str | None = None
+    coarse_start: bool = False
 
 
 def _spotter_gps(inp: RunInputs) -> list[FrameResult]:
@@ -60,8 +72,29 @@ def _spotter_gps(inp: RunInputs) -> list[FrameResult]:
 
 
 def _spotter_free(inp: RunInputs) -> list[FrameResult]:
-    first = inp.truth[0]
-    return localize_sequence(inp.db, inp.seq_dir, "free", inp.cfg, (first.lat, first.lon))[0]
+    return localize_sequence(inp.db, inp.seq_dir, "free", inp.cfg, DEFAULT)[0]
+
+
+def _spotter_kidnapped(inp: RunInputs) -> list[FrameResult]:
+    return localize_sequence(inp.db, inp.seq_dir, "free", inp.cfg, Start(KIDNAPPED))[0]
+
+
+def start_record(kind: str, gt_csvs: list[Path]) -> dict[str, Any]:
+    """results.json `start` of a GPS-free method over its sequences (each folder holds frames.csv and gt.csv): the
+    kind, the mean σ it was given, and its mean distance from the first ground-truth position (scoring only)."""
+    starts = [resolve_start(kind if kind != KIDNAPPED else Start(KIDNAPPED), read_sequence(g.parent)) for g in gt_csvs]
+    kinds = sorted({s.kind for s in starts})
+    placed = [(s, read_ground_truth(g)[0]) for s, g in zip(starts, gt_csvs, strict=True) if s.kind != KIDNAPPED]
+    offsets = []
+    for s, gt in placed:
+        proj = Projector(utm_epsg_for(gt.lat, gt.lon))
+        offsets.append(float(np.hypot(*np.subtract(proj.to_utm(s.lat, s.lon), proj.to_utm(gt.lat, gt.lon)))))
+    return {
+        "kind": kinds[0] if len(kinds) == 1 else kinds,
+        "sigma_m": float(np.mean([s.sigma_m for s, _ in placed])) if placed else None,
+        "offset_m": float(np.mean(offsets)) if offsets else None,
+        "sequences": len(starts),
+    }
 
 
 def _gps_only(inp: RunInputs) -> list[FrameResult]:
@@ -87,7 +120,14 @@ _BASE: dict[str, tuple[Callable[[RunInputs], list[FrameResult]], bool, bool, str
         _spotter_free,
         False,
         True,
-        "`spotter localize --mode free`: GPS-free, started from the first ground-truth position as a known start",
+        "`spotter localize --mode free`: GPS-free, started from the sequence's first GPS fix with its σ (no other "
+        "GPS); at the largest σ of Table IV from that variant's first fix, a coarse start",
+    ),
+    "Spotter (kidnapped)": (
+        _spotter_kidnapped,
+        False,
+        True,
+        "`spotter localize --mode free --start none`: GPS-free with no start at all (global retrieval until locked)",
     ),
     "GPS only": (_gps_only, True, False, "raw GPS fixes, held between fixes"),
     "AnyLocGPS": (
@@ -110,8 +150,17 @@ _BASE: dict[str, tuple[Callable[[RunInputs], list[FrameResult]], bool, bool, str
 def suite_methods(backends: list[str]) -> dict[str, MethodSpec]:
     """The methods of a suite: the base ones on `backends[0]`, then SpotterGPS on every other backend."""
     main = backends[0]
+    starts = {"Spotter": DEFAULT, "Spotter (kidnapped)": KIDNAPPED}
     methods = {
-        name: MethodSpec(name, fn, main, uses_gps, f"{note} ({main} database)" if features else note)
+        name: MethodSpec(
+            name,
+            fn,
+            main,
+            uses_gps,
+            f"{note} ({main} database)" if features else note,
+            starts.get(name),
+            name == "Spotter",
+        )
         for name, (fn, uses_gps, features, note) in _BASE.items()
     }
     for b in backends[1:]:

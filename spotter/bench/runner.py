@@ -23,7 +23,7 @@ from typing import Any
 from spotter.bench.baselines import QueryDescriptors, describe_queries
 from spotter.bench.gps_noise import with_gps_sigma
 from spotter.bench.machine import REFERENCE, machine_info, reference_ms
-from spotter.bench.methods import MethodSpec, RunInputs, suite_methods
+from spotter.bench.methods import MethodSpec, RunInputs, start_record, suite_methods
 from spotter.bench.scoring import pooled_scores
 from spotter.bench.stamps import read_stamp, settings_key, stamp_path, write_stamp
 from spotter.config import SpotterConfig
@@ -268,6 +268,12 @@ def _queries(out: Path, db: Database, run: SequenceRun, cfg: SpotterConfig) -> C
     return load
 
 
+def _runs_on(method: MethodSpec, variant: str, coarse: str | None) -> bool:
+    """Every method runs on the native sequence, GPS methods on every σ variant, a GPS-free method with a coarse
+    start also on the largest σ variant (`coarse`)."""
+    return variant == NATIVE or method.uses_gps or (method.coarse_start and variant == coarse)
+
+
 def run_method(
     state: BenchState,
     method: MethodSpec,
@@ -289,7 +295,9 @@ def run_method(
         / f"{run.variant}.csv"
     )
     db_state = [db.key, db.built_at]  # a rebuilt or resumed database invalidates the runs against the old one
-    key = settings_key({"method": method.name, "db": db_state, "seq": run.key, "localizer": cfg.to_dict()})
+    key = settings_key(
+        {"method": method.name, "start": method.start, "db": db_state, "seq": run.key, "localizer": cfg.to_dict()}
+    )
     if read_stamp(csv, key) is not None:
         _count(state, True)
         return csv
@@ -356,9 +364,10 @@ def run_suite(
         city = spec["city"]
         runs = ensure_sequences(out, set_name, spec, cities[city][0], truth_key(suite["cities"][city]), sigmas, log)
         state.sequences += runs
+        coarse = sigma_variant(max(sigmas)) if sigmas else None
         for run in runs:
             for method in state.methods.values():
-                if run.variant != NATIVE and not method.uses_gps:
+                if not _runs_on(method, run.variant, coarse):
                     continue
                 db = dbs[(city, method.backend)]
                 cfg = city_config(suite["cities"][city], method.backend)
@@ -417,24 +426,30 @@ def database_summary(dbs: list[Database], city_dirs: dict[str, Path] | None = No
     }
 
 
+def method_scores(state: BenchState, variant: str) -> dict[str, Any]:
+    """Pooled scores of every method run on `variant`; a GPS-free method's record says which start it used."""
+    out = {}
+    for name, m in state.methods.items():
+        runs = state.runs.get((name, variant))
+        if runs is None:
+            continue
+        out[name] = pooled_scores(runs)
+        if m.start is not None:
+            out[name]["start"] = start_record(m.start, [gt for _, gt in runs])
+    return out
+
+
 def results(state: BenchState) -> dict[str, Any]:
-    """results.json: the suite, the machine, pooled scores per method, the GPS-σ ablation and the database cost."""
+    """results.json: the suite, the machine, pooled scores per method, the GPS-σ ablation and the database cost
+    (the ablation's largest σ also holds GPS-free Spotter started from that variant's first fix)."""
     main_backend = next(iter(state.methods.values())).backend
-    ablation = {}
-    for sigma in state.suite["sigmas"]:
-        variant = sigma_variant(float(sigma))
-        ablation[f"{float(sigma):g}"] = {
-            name: pooled_scores(state.runs[(name, variant)])
-            for name, m in state.methods.items()
-            if m.uses_gps and (name, variant) in state.runs
-        }
+    sigmas = [float(s) for s in state.suite["sigmas"]]
+    ablation = {f"{sigma:g}": method_scores(state, sigma_variant(sigma)) for sigma in sigmas}
     return {
         "suite": state.suite_name,
         "world": state.world,
         "machine": state.machine,
-        "methods": {
-            name: pooled_scores(state.runs[(name, NATIVE)]) for name in state.methods if (name, NATIVE) in state.runs
-        },
+        "methods": method_scores(state, NATIVE),
         "gps_ablation": ablation,
         "database": database_summary([d for d in state.databases if d.backend == main_backend], state.cities),
     }
@@ -443,8 +458,6 @@ def results(state: BenchState) -> dict[str, Any]:
 def side_results(state: BenchState) -> dict[str, Any]:
     """results.json `worlds.<world>` of a side world: pooled scores per method and its database record."""
     return {
-        "methods": {
-            name: pooled_scores(state.runs[(name, NATIVE)]) for name in state.methods if (name, NATIVE) in state.runs
-        },
+        "methods": method_scores(state, NATIVE),
         "database": database_summary(state.databases, state.cities),
     }

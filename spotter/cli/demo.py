@@ -3,13 +3,12 @@
 Each step calls the library functions its `spotter` command calls and prints what that command prints,
 headed by the command line a user would type: simulated city -> database build (Prefect flow on Dask) ->
 query sequence -> the catalog's TUF repository (key ceremony, served on loopback) -> a device store synced
-around the sequence's start, and a verified offline bundle -> localization with GPS (from the bundle) and
-without (from the device store) -> evaluation.
+around the sequence's first GPS fix, and a verified offline bundle -> localization with GPS (from the bundle) and
+without (from the device store, starting from that first fix with its σ) -> evaluation.
 """
 
 from __future__ import annotations
 
-import csv
 import json
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -31,10 +30,15 @@ def _step(step: str, args: list[str]) -> None:
     typer.secho(f"\n== {step}: spotter {' '.join(args)}", bold=True, err=True)
 
 
-def _first_position(gt_csv: Path) -> str:
-    with gt_csv.open() as fh:
-        row = next(csv.DictReader(fh))
-    return f"{row['lat']},{row['lon']}"
+def _first_fix(seq: Path) -> str:
+    """LAT,LON of the sequence's first GPS fix: where the device is told it starts (never the ground truth)."""
+    from spotter.localize.sequence import read_sequence
+    from spotter.localize.start import KIDNAPPED, resolve_start
+
+    start = resolve_start("default", read_sequence(seq))
+    if start.kind == KIDNAPPED:
+        raise InputError(f"{seq}: the demo's sequence has no GPS fix to sync the device around")
+    return f"{start.lat:.8f},{start.lon:.8f}"
 
 
 def _simulate_city(city: Path) -> None:
@@ -111,20 +115,17 @@ def _bundle(cat: Path, around: str, out: Path) -> None:
     print_summary(pack_bundle(str(cat), str(out), None, around, BUNDLE_RADIUS_M, None))
 
 
-def _localize_and_score(
-    db: Path, seq: Path, mode: str, res: Path, start: str | None, trust: BundleTrust | None
-) -> dict:
-    """Localize the sequence against `db` (GPS-free from `start`; a bundle verified against `trust`) and score it."""
+def _localize_and_score(db: Path, seq: Path, mode: str, res: Path, trust: BundleTrust | None) -> dict:
+    """Localize the sequence against `db` (GPS-free from the default start, the first GPS fix; a bundle verified
+    against `trust`) and score it."""
     from spotter.cli.localize import localize_to_files, score_files
     from spotter.config import SpotterConfig
-    from spotter.geo import parse_latlon
 
     pred, gt, plot = res / f"{mode}.csv", seq / "gt.csv", res / f"{mode}.png"
     args = ["--db", str(db), "--sequence", str(seq), "--mode", mode, "--out", str(pred)]
-    args += ["--start", start] if start is not None else []
     args += ["--root", str(trust.root), "--trusted", str(trust.trusted_dir)] if trust is not None else []
     _step(f"localize ({mode})", ["localize", *args])
-    localize_to_files(db, seq, mode, pred, SpotterConfig.load(None), parse_latlon(start) if start else None, trust)
+    localize_to_files(db, seq, mode, pred, SpotterConfig.load(None), "default", trust)
     _step(f"evaluate ({mode})", ["evaluate", "--pred", str(pred), "--gt", str(gt), "--plot", str(plot), "--json"])
     return score_files(pred, gt, plot).to_dict()
 
@@ -144,13 +145,13 @@ def demo(
     _simulate_city(city)
     _build(city, cat)
     seq = _render_sequence(city, seqs, seconds)
-    start = _first_position(seq / "gt.csv")
+    start = _first_fix(seq)
     root_json = _init_repository(cat, w / "keys" / "root.pem")
     _serve_and_sync(cat, start, device, root_json)
     _bundle(cat, start, w / "area.bundle")
     scores = {
-        "gps": _localize_and_score(w / "area.bundle", seq, "gps", res, None, BundleTrust(root_json, w / "trusted")),
-        "free": _localize_and_score(device, seq, "free", res, start, None),
+        "gps": _localize_and_score(w / "area.bundle", seq, "gps", res, BundleTrust(root_json, w / "trusted")),
+        "free": _localize_and_score(device, seq, "free", res, None),
     }
     (res / "scores.json").write_text(json.dumps(scores, indent=1))
     typer.secho("\n== results", bold=True)

@@ -14,6 +14,7 @@ from spotter.errors import InputError
 if TYPE_CHECKING:
     from spotter.config import SpotterConfig
     from spotter.eval.metrics import Scores
+    from spotter.localize.start import Start
     from spotter.tiles.bundle import BundleTrust
 
 
@@ -23,18 +24,23 @@ def localize_to_files(
     mode: str,
     out: Path,
     cfg: SpotterConfig,
-    start: tuple[float, float] | None = None,
+    start: str | Start = "default",
     trust: BundleTrust | None = None,
 ) -> None:
     """Localize a sequence with a live progress bar, write the trajectory files and print what was written
-    (`localize` and the demo)."""
+    (`localize` and the demo); GPS-free, print which start it used first."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from spotter.localize.output import write_all
     from spotter.localize.run import localize_sequence
     from spotter.localize.sequence import read_sequence
+    from spotter.localize.start import resolve_start
 
-    n_frames = len(read_sequence(sequence).frames)
+    seq = read_sequence(sequence)
+    n_frames = len(seq.frames)
+    if mode == "free":
+        start = resolve_start(start, seq)
+        print(f"GPS-free {start.describe()}")
     t0 = time.perf_counter()
     with Progress(
         TextColumn("localize {task.fields[mode]}"),
@@ -70,7 +76,11 @@ def localize(
     sequence: Path = typer.Option(..., help="Sequence folder (camera.json, frames.csv, frames/)."),
     mode: str = typer.Option("gps", help="gps (SpotterGPS) | free (Spotter, GPS-free)."),
     out: Path = typer.Option(..., help="Trajectory CSV to write (GeoJSON and TUM files beside it)."),
-    start: str = typer.Option(None, help="LAT,LON of the first frame (GPS-free cold start)."),
+    start: str = typer.Option(
+        None,
+        help="GPS-free start: LAT,LON[,SIGMA_M] of the first frame (σ in metres, 20 if left out), or 'none' for a "
+        "kidnapped start with no prior; default: the sequence's first GPS fix with its σ (none without GPS).",
+    ),
     config: Path = typer.Option(None, help="YAML configuration file."),
     root: Path = typer.Option(
         None, help="With a bundle: the repository's root.json (given out of band) it is verified against."
@@ -83,17 +93,19 @@ def localize(
 ) -> None:
     """Localize every frame of a sequence against a database."""
     from spotter.config import SpotterConfig
-    from spotter.geo import parse_latlon
     from spotter.localize.engine import MODES
+    from spotter.localize.start import parse_start
     from spotter.tiles.bundle import BundleTrust
 
     if mode not in MODES:
         raise InputError(f"--mode must be one of {', '.join(MODES)}, got '{mode}'")
+    if start is not None and mode != "free":
+        raise InputError("--start applies to --mode free (GPS mode starts from each frame's GPS fix)")
     if out.suffix.lower() != ".csv":
         raise InputError(f"--out must be a .csv file, got {out}")
     cfg = SpotterConfig.load(config)
     trust = BundleTrust(root, trusted) if root is not None or trusted is not None else None
-    localize_to_files(db, sequence, mode, out, cfg, parse_latlon(start) if start else None, trust)
+    localize_to_files(db, sequence, mode, out, cfg, parse_start(start), trust)
 
 
 def score_files(pred: Path, gt: Path, plot: Path | None = None) -> Scores:

@@ -5,6 +5,11 @@ top-K cosine) -> matching in similarity order with homography MAGSAC and early s
 jump gate -> Kalman update. Beyond the paper: the first PnP position starts the filter only once a second one
 agrees with it, and in GPS mode a filter that the GPS fixes persistently disown is dropped and re-acquired.
 Every frame gets a record with a status; nothing here stops a run.
+
+GPS-free, the run starts from an acquisition prior (a start a user has: a position with its σ, see
+spotter.localize.start) or from nothing (kidnapped: global retrieval over the database). Until the filter holds
+a confirmed position the search is a disc of 38·λ + 3·σ around the prior and the first PnP position must lie in
+it; a frame without a filtered position reports its prior (the start, or in GPS mode the fix) as the estimate.
 """
 
 from __future__ import annotations
@@ -21,10 +26,12 @@ from spotter.localize import retrieval, verify
 from spotter.localize.kalman import KalmanFilter2D, OdometryAligner, fallback_process_sigma, measurement_sigma
 from spotter.localize.pose import PnpResult, solve_pnp, unique_correspondences
 from spotter.localize.priors import (
+    AcquisitionPrior,
     GpsConsistency,
     GpsHeading,
     GpsMotion,
     SearchRadius,
+    SearchWindow,
     gate_threshold_free,
     gate_threshold_gps,
 )
@@ -60,8 +67,9 @@ class FrameInput:
 
 @dataclass
 class FrameResult:
-    """The per-frame output record: position is the filtered estimate (None before the filter's first fix),
-    pnp_* the raw PnP position of this frame, gps_* the frame's own GPS fix."""
+    """The per-frame output record: position is the filtered estimate (before the filter's first fix: the frame's
+    prior, i.e. the GPS fix or the GPS-free start; None when there is none), pnp_* the raw PnP position of this
+    frame, gps_* the frame's own GPS fix."""
 
     frame: str
     t: float
@@ -92,7 +100,11 @@ class _Attempt:
 
 
 class Localizer:
-    """Stateful localizer over one sequence; call `process` per frame in time order."""
+    """Stateful localizer over one sequence; call `process` per frame in time order.
+
+    `start` is the GPS-free run's acquisition prior (ignored in GPS mode, whose prior is each frame's fix); None
+    starts GPS-free kidnapped.
+    """
 
     def __init__(
         self,
@@ -104,7 +116,7 @@ class Localizer:
         cfg: LocalizerConfig,
         mode: str,
         max_keypoints: int = 1024,
-        start: tuple[float, float] | None = None,
+        start: AcquisitionPrior | None = None,
     ) -> None:
         if mode not in MODES:
             raise InputError(f"mode must be one of {', '.join(MODES)}, got '{mode}'")
@@ -122,16 +134,17 @@ class Localizer:
         self.last_fix: tuple[float, float, float, float] | None = None  # t, easting, northing, sigma
         self.pending: tuple[float, np.ndarray] | None = None  # acquisition: a PnP position awaiting confirmation
         self._graph: tuple[tuple[str, ...], StreetGraph, np.ndarray] | None = None
-        if start is not None:
-            self.kf = KalmanFilter2D(np.asarray(start, float), cfg.sigma_p0_m)
+        self.acquire = start if mode == "free" else None
 
     # ---- per frame -------------------------------------------------------------------------------------
     def process(self, fin: FrameInput) -> FrameResult:
         ms = {s: 0.0 for s in STAGES}
         if self.t_prev is not None and fin.t < self.t_prev:
-            return self._record(fin, "time_backwards", None, 0, None, ms)
+            return self._record(fin, "time_backwards", None, 0, None, ms, None)
         if fin.gps is not None:
             self.last_fix = (fin.t, *fin.gps)
+        if self.acquire is not None:
+            self.acquire = self.acquire.anchored(fin.t)
         gps = fin.gps if self.mode == "gps" else None
         if gps is None and self.mode == "gps" and self.kf is None:
             gps = self._aged_fix(fin.t)
@@ -152,6 +165,7 @@ class Localizer:
             self._predict(fin, self._prediction_motion(fin.t, motion), dt, dt_succ)
             if self.mode == "gps" and fin.gps is not None and self._diverged_from_gps(fin.t, fin.gps):
                 prev = None
+        window = self._window(gps, fin.t)
         ms["filter"] += _ms(tic)
 
         tic = time.perf_counter()
@@ -160,29 +174,28 @@ class Localizer:
         ms["features"] = _ms(tic)
         if gdesc is None or len(feats) < self.cfg.min_pnp_inliers:
             self.radius.record(False)
-            return self._record(fin, "predicted_only", None, 0, None, ms)
+            return self._record(fin, "predicted_only", None, 0, None, ms, window)
 
-        prior = self._prior(gps)
-        if prior is None and self.mode == "gps":
+        if window is None and self.mode == "gps":
             self.radius.record(False)
-            return self._record(fin, "no_prior", None, 0, None, ms)
-        attempt = self._attempt(feats, gdesc, prior, gps, motion, ms)
+            return self._record(fin, "no_prior", None, 0, None, ms, window)
+        attempt = self._attempt(feats, gdesc, window, motion, ms)
         if attempt.pnp is None:
             self.radius.record(False)
-            return self._record(fin, attempt.status, None, attempt.tried, None, ms)
+            return self._record(fin, attempt.status, None, attempt.tried, None, ms, window)
 
         tic = time.perf_counter()
         pnp = attempt.pnp
         z = np.array([pnp.easting, pnp.northing])
         sigma_r = measurement_sigma(self.cfg, pnp.rmse_px, pnp.inliers)
-        ref, tau = self._gate_reference(prev, gps, motion, dt, dt_succ)
+        ref, tau = self._gate_reference(prev, gps, motion, dt, dt_succ, window)
         if ref is not None and float(np.linalg.norm(z - ref)) > tau:
             self.radius.record(False)
             ms["filter"] += _ms(tic)
-            return self._record(fin, "rejected_by_gate", pnp, attempt.tried, sigma_r, ms)
+            return self._record(fin, "rejected_by_gate", pnp, attempt.tried, sigma_r, ms, window)
         if self.kf is None and not self._confirmed(fin.t, z):
             ms["filter"] += _ms(tic)
-            return self._record(fin, "unconfirmed", pnp, attempt.tried, sigma_r, ms)
+            return self._record(fin, "unconfirmed", pnp, attempt.tried, sigma_r, ms, window)
         if self.kf is None:
             self.kf = KalmanFilter2D(z, self.cfg.sigma_p0_m)
         else:
@@ -194,7 +207,7 @@ class Localizer:
         self.heading = pnp.heading_deg
         self.radius.record(True)
         ms["filter"] += _ms(tic)
-        return self._record(fin, "localized", pnp, attempt.tried, sigma_r, ms)
+        return self._record(fin, "localized", pnp, attempt.tried, sigma_r, ms, window)
 
     # ---- stages ----------------------------------------------------------------------------------------
     def _features(self, image: np.ndarray | None) -> Features:
@@ -263,24 +276,30 @@ class Localizer:
         t_fix, e, n, sigma = self.last_fix
         return e, n, sigma + self.cfg.v_max_mps * (t - t_fix)
 
-    def _prior(self, gps: tuple[float, float, float] | None) -> tuple[np.ndarray, float | None] | None:
-        """(centre, sigma for the radius) of this frame's search: the GPS fix, else the filter state."""
+    def _window(self, gps: tuple[float, float, float] | None, t: float) -> SearchWindow | None:
+        """This frame's search window: around the GPS fix (GPS mode), the filter state, or the acquisition prior."""
         if self.mode == "gps":
             if gps is not None and self.kf is not None and self.cfg.fuse_gps_prior:
-                return fuse_gaussians(np.array(gps[:2]), gps[2], self.kf.x, self.kf.sigma_m)
-            if gps is not None:
-                return np.array(gps[:2]), gps[2]
-            if self.kf is not None:
-                return self.kf.x.copy(), self.kf.sigma_m
-            return None
+                centre, sigma = fuse_gaussians(np.array(gps[:2]), gps[2], self.kf.x, self.kf.sigma_m)
+            elif gps is not None:
+                centre, sigma = np.array(gps[:2]), gps[2]
+            elif self.kf is not None:
+                centre, sigma = self.kf.x.copy(), self.kf.sigma_m
+            else:
+                return None
+            return SearchWindow(centre, self.radius.radius(sigma))
         if self.kf is not None:
-            return self.kf.x.copy(), None
+            return SearchWindow(self.kf.x.copy(), self.radius.radius(None), along_streets=True)
+        if self.acquire is not None:
+            sigma = self.acquire.sigma_at(t, self.cfg.v_max_mps)
+            return SearchWindow(self.acquire.centre, self.radius.radius_acquire(sigma))
         return None
 
     def _gate_reference(
-        self, prev: np.ndarray | None, gps, motion: GpsMotion, dt: float, dt_succ: float
+        self, prev: np.ndarray | None, gps, motion: GpsMotion, dt: float, dt_succ: float, window: SearchWindow | None
     ) -> tuple[np.ndarray | None, float]:
-        """Where a new PnP position is compared against, and the jump-gate threshold τ."""
+        """Where a new PnP position is compared against, and the jump-gate threshold τ (GPS-free without a track:
+        the acquisition window itself)."""
         if self.mode == "gps":
             # not in the paper: once the filter is tighter than the fix, its own sigma bounds the jump (with σ = 30 m
             # GPS the paper's τ passes look-alike facades 30-50 m from a well-tracked position)
@@ -290,24 +309,28 @@ class Localizer:
             if prev is not None:
                 return prev, tau
             return (np.array(gps[:2]) if gps is not None else None), tau
+        if prev is None and window is not None:
+            return window.centre, window.radius_m
         return prev, gate_threshold_free(self.cfg, dt_succ)
 
-    def _attempt(self, feats, gdesc, prior, gps, motion: GpsMotion, ms: dict[str, float]) -> _Attempt:
+    def _attempt(self, feats, gdesc, window: SearchWindow | None, motion: GpsMotion, ms: dict[str, float]) -> _Attempt:
         tic = time.perf_counter()
-        if prior is None:
+        cfg = self.cfg
+        if window is None:
             index, rows, sims = self._cold_start_candidates(gdesc)
         else:
-            centre, sigma = prior
-            r = self.radius.radius(sigma)
-            index = self.store.index_around(centre[0], centre[1], r)
+            centre = window.centre
+            index = self.store.index_around(centre[0], centre[1], max(window.radius_m, cfg.coverage_reach_m))
             # a viewpoint with fewer landmarks than a verification needs cannot be the answer
-            mask = retrieval.spatial_mask(index, centre, r) & (index.n_keypoints >= self.cfg.min_homography_inliers)
-            if self.mode == "free":
+            usable = index.n_keypoints >= cfg.min_homography_inliers
+            r = retrieval.covering_radius(index, usable, centre, window.radius_m, cfg.coverage_places)
+            mask = retrieval.spatial_mask(index, centre, r) & usable
+            if self.mode == "gps":
+                mask &= retrieval.heading_mask(index, motion.heading_deg, cfg.heading_max_dev_deg)
+            elif window.along_streets:
                 mask &= self._street_mask(index, centre, r)
-            else:
-                mask &= retrieval.heading_mask(index, motion.heading_deg, self.cfg.heading_max_dev_deg)
             # until the filter holds a first position (acquisition), look at a wider pool of candidates
-            k = self.cfg.top_k if self.kf is not None else self.cfg.cold_start_top_k
+            k = cfg.top_k if self.kf is not None else cfg.cold_start_top_k
             rows, sims = retrieval.top_k(index, mask, gdesc, k)
         ms["retrieval"] = _ms(tic)
         if len(rows) == 0:
@@ -381,10 +404,14 @@ class Localizer:
         sims = np.array([s for s, tid, v in best if (tid, v) in pos], dtype=np.float32)
         return index, rows, sims
 
-    def _record(self, fin: FrameInput, status: str, pnp: PnpResult | None, tried: int, sigma_r, ms) -> FrameResult:
+    def _record(
+        self, fin: FrameInput, status: str, pnp: PnpResult | None, tried: int, sigma_r, ms, window: SearchWindow | None
+    ) -> FrameResult:
         if self.kf is not None:
             e, n = float(self.kf.x[0]), float(self.kf.x[1])
-        else:  # no filtered estimate exists before the first accepted localization (the fix is in gps_*)
+        elif window is not None:  # no filtered position yet: the prior is the best estimate the device has
+            e, n = float(window.centre[0]), float(window.centre[1])
+        else:
             e = n = None
         return FrameResult(
             frame=fin.frame,

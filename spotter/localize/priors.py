@@ -1,4 +1,5 @@
-"""The search window and sanity checks of the paper's Section III-B: adaptive radius, GPS heading, jump gate."""
+"""The search window and sanity checks of the paper's Section III-B: adaptive radius, GPS heading, jump gate, and
+the acquisition prior of a GPS-free run (a start position with its uncertainty)."""
 
 from __future__ import annotations
 
@@ -31,9 +32,50 @@ class SearchRadius:
         else:
             self.scale = min(self.cfg.lambda_max, self.scale * self.cfg.lambda_failure)
 
+    def radius_acquire(self, sigma_m: float) -> float:
+        """GPS-free without a track: r = 38·λ + k·σ of the acquisition prior (k = `start_sigma_k`)."""
+        return self.cfg.radius_free_m * self.scale + self.cfg.start_sigma_k * sigma_m
+
     def reset(self) -> None:
         """Back to λ_init (a re-acquisition starts the search as wide as the first frame's)."""
         self.scale = self.cfg.lambda_init
+
+
+@dataclass(frozen=True)
+class AcquisitionPrior:
+    """Where a GPS-free run searches while it holds no track: a position (UTM metres) with its 1-σ error at time t.
+
+    Not in the paper (whose GPS-free run starts from a known position): the σ of a start a user has (the first GPS
+    fix, a typed-in position) widens the search window, r = 38·λ + k·σ(t), and the same window bounds where the
+    first PnP position may lie. σ(t) = σ + v_max·|t − t0|: the user may have walked since the start held. t0 None
+    means the first frame's time (set by `anchored`).
+    """
+
+    easting: float
+    northing: float
+    sigma_m: float
+    t: float | None = None
+
+    def anchored(self, t: float) -> AcquisitionPrior:
+        """The prior with t0 set to `t` when it had none."""
+        return self if self.t is not None else AcquisitionPrior(self.easting, self.northing, self.sigma_m, t)
+
+    def sigma_at(self, t: float, v_max_mps: float) -> float:
+        """σ at time t: the start's σ grown by how far a walker gets since it held."""
+        return self.sigma_m + v_max_mps * abs(t - (self.t if self.t is not None else t))
+
+    @property
+    def centre(self) -> np.ndarray:
+        return np.array([self.easting, self.northing])
+
+
+@dataclass(frozen=True)
+class SearchWindow:
+    """One frame's candidate region: centre (UTM), radius (m), and whether the street graph constrains it."""
+
+    centre: np.ndarray
+    radius_m: float
+    along_streets: bool = False
 
 
 @dataclass(frozen=True)

@@ -29,3 +29,18 @@ def top_k(index: ViewIndex, mask: np.ndarray, query_global: np.ndarray, k: int) 
     sim = index.global_desc[rows] @ np.asarray(query_global, np.float32)
     order = np.argsort(-sim, kind="stable")[:k]
     return rows[order], sim[order]
+
+
+def covering_radius(index: ViewIndex, usable: np.ndarray, centre: np.ndarray, radius_m: float, places: int) -> float:
+    """`radius_m`, widened where needed to reach the `places` nearest distinct viewpoint positions among `usable`.
+
+    Not in the paper: at λ = 0.5 the radius 15·λ + σ (7.5 m at σ = 0) is shorter than the 30 m viewpoint spacing,
+    so a query between two viewpoints found none. The floor keeps the viewpoints either side of the query in the
+    search whatever the spacing; it never narrows the radius.
+    """
+    if places <= 0 or not usable.any():
+        return radius_m
+    xy = np.round(np.stack([index.easting[usable], index.northing[usable]], axis=1), 1)
+    positions = np.unique(xy, axis=0)
+    d = np.sort(np.hypot(positions[:, 0] - centre[0], positions[:, 1] - centre[1]))
+    return max(radius_m, float(d[min(places, len(d)) - 1]))

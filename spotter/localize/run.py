@@ -13,9 +13,11 @@ from spotter.errors import InputError
 from spotter.geo import Projector
 from spotter.localize.engine import FrameInput, FrameResult, Localizer
 from spotter.localize.sequence import Sequence, read_sequence
+from spotter.localize.start import DEFAULT, Start, resolve_start
 from spotter.localize.tilestore import TileStore
 from spotter.tiles.bundle import BundleTrust
 from spotter.vision.globaldesc.base import GlobalDescriptor
+from spotter.weights import localizer_weights
 
 
 def load_describer(store: TileStore, cfg: SpotterConfig) -> GlobalDescriptor:
@@ -36,9 +38,10 @@ def load_describer(store: TileStore, cfg: SpotterConfig) -> GlobalDescriptor:
 
 
 def build_localizer(
-    store: TileStore, seq: Sequence, mode: str, cfg: SpotterConfig, start: tuple[float, float] | None
+    store: TileStore, seq: Sequence, mode: str, cfg: SpotterConfig, start: str | Start = DEFAULT
 ) -> Localizer:
-    """A Localizer with the feature backend and codebook recorded in the database's tiles."""
+    """A Localizer with the feature backend and codebook recorded in the database's tiles; GPS-free it starts from
+    `start` (by default the sequence's first GPS fix, see spotter.localize.start)."""
     import dataclasses
 
     from spotter.vision.features import extractor_from_config
@@ -49,20 +52,20 @@ def build_localizer(
     fcfg = dataclasses.replace(cfg.features, backend=backend)
     extractor = extractor_from_config(fcfg, runtime=cfg.localizer.feature_runtime)
     matcher = matcher_from_config(fcfg)
-    start_en = None
-    if start is not None:
-        e, n = Projector(store.epsg).to_utm(*start)
-        start_en = (float(e), float(n))
+    describer = load_describer(store, cfg)
+    gcfg = dataclasses.replace(cfg.global_desc, backend=str(head.get("global_backend") or cfg.global_desc.backend))
+    store.require(localizer_weights(fcfg, gcfg), describer.id if gcfg.backend == "vlad" else "")
+    prior = resolve_start(start, seq).prior(store.epsg) if mode == "free" else None
     return Localizer(
         store,
         extractor,
         matcher,
-        load_describer(store, cfg),
+        describer,
         working_intrinsics(seq.intrinsics, cfg.localizer.query_width),
         cfg.localizer,
         mode,
         cfg.features.query_max_keypoints,
-        start_en,
+        prior,
     )
 
 
@@ -94,12 +97,12 @@ def localize_sequence(
     sequence: str | Path,
     mode: str,
     cfg: SpotterConfig | None = None,
-    start: tuple[float, float] | None = None,
+    start: str | Start = DEFAULT,
     on_frame: Callable[[FrameResult], None] | None = None,
     trust: BundleTrust | None = None,
 ) -> tuple[list[FrameResult], int]:
     """Run the localizer over every frame; returns the per-frame records and the database's EPSG (a bundle is
-    verified against `trust`)."""
+    verified against `trust`; GPS-free starts from `start`, by default the first GPS fix)."""
     cfg = cfg or SpotterConfig()
     seq = read_sequence(sequence)
     if mode == "gps" and not seq.has_gps:
