@@ -60,11 +60,11 @@ def prepare(work: Path, layout: str, seconds: float, gps_sigma: float, seed: int
     return catalog, seq, gt
 
 
-def run_mode(catalog: Path, seq: Path, gt: Path, mode: str, start, out: Path) -> dict:
+def run_mode(catalog: Path, seq: Path, gt: Path, mode: str, out: Path) -> dict:
     cfg = SpotterConfig()
     stamps: list[float] = []
     t0 = time.perf_counter()
-    results, epsg = localize_sequence(catalog, seq, mode, cfg, start, lambda r: stamps.append(time.perf_counter()))
+    results, epsg = localize_sequence(catalog, seq, mode, cfg, on_frame=lambda r: stamps.append(time.perf_counter()))
     wall = stamps[-1] - t0
     write_all(out, results, epsg)
     s = score(read_trajectory(out), read_ground_truth(gt))
@@ -94,10 +94,9 @@ def main() -> None:
     args = ap.parse_args()
     args.workdir.mkdir(parents=True, exist_ok=True)
     catalog, seq, gt = prepare(args.workdir, args.layout, args.seconds, 0.0, args.seed)
-    first = read_ground_truth(gt)[0]
-    rows = [
-        run_mode(catalog, seq, gt, "gps", None, args.workdir / "gps.csv"),
-        run_mode(catalog, seq, gt, "free", (first.lat, first.lon), args.workdir / "free.csv"),
+    rows = [  # GPS-free starts from the sequence's first GPS fix with its sigma (the default start)
+        run_mode(catalog, seq, gt, "gps", args.workdir / "gps.csv"),
+        run_mode(catalog, seq, gt, "free", args.workdir / "free.csv"),
     ]
     for r in rows:
         stages = "  ".join(f"{k} {v:6.1f}" for k, v in r["ms_per_stage"].items())
