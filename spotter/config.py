@@ -163,6 +163,10 @@ class LocalizerConfig:
     # and tiles are loaded at least `coverage_reach_m` around the centre so those are found (2x the 30 m spacing)
     coverage_places: int = 2
     coverage_reach_m: float = 60.0
+    # GPS-free lost track (not in the paper): this many gate rejections in a row at one place (0: never), or this
+    # long without a success (0: never), drop the filter and re-acquire from its last position
+    lost_rejections: int = 4
+    lost_after_s: float = 8.0
 
 
 @dataclass(frozen=True)

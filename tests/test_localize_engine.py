@@ -422,3 +422,39 @@ def test_gps_mode_between_fixes_uses_the_latest_fix_until_the_filter_exists(worl
     res = loc.process(FrameInput("2", 0.4, frames[2][2], None))
     assert res.status == "localized"
     assert math.hypot(res.easting - truth[2][0], res.northing - truth[2][1]) < 0.5
+
+
+def kidnap_walk(world: World, replay: Replay, n_before: int, n_after: int, jump_m: float):
+    """The walk of `walk`, the camera carried `jump_m` further east after `n_before` frames (no odometry)."""
+    frames, truth = [], []
+    for k in range(n_before + n_after):
+        t = 0.2 * k
+        C = (E0 + 30 + 1.4 * t + (jump_m if k >= n_before else 0.0), N0 + 3.0, 1.6)
+        f, idx = world.view(C, 20.0, 0.04, 0.7, 900)
+        frames.append((k, t, replay.add(k, f, global_of(f, world, idx))))
+        truth.append(C)
+    return frames, np.array(truth)
+
+
+@pytest.mark.parametrize(
+    "jump_m, frames_after, lost_cfg",
+    [
+        (60.0, 30, {"lost_rejections": 0}),  # the true place is seen and gated: four rejections in a row at one place
+        (100.0, 30, {"lost_rejections": 0}),
+        (150.0, 60, {"lost_after_s": 0.0}),  # out of every window: 8 s without a success, then a widening search
+    ],
+)
+def test_free_mode_loses_and_reacquires_the_track(world, tile, jump_m, frames_after, lost_cfg):
+    """A GPS-free track whose filter is left behind: with lost-track detection the localizer re-acquires the
+    camera's true place; with that rule off (the paper's engine) it never does."""
+    for cfg, recovers in ((LocalizerConfig(), True), (LocalizerConfig(**lost_cfg), False)):
+        replay = Replay()
+        frames, truth = kidnap_walk(world, replay, 5, frames_after, jump_m)
+        loc = make_localizer(tile, replay, "free", start=AcquisitionPrior(truth[0][0], truth[0][1], 3.0), cfg=cfg)
+        out = [loc.process(FrameInput(str(k), t, img, None)) for k, t, img in frames]
+        err = math.hypot(out[-1].easting - truth[-1][0], out[-1].northing - truth[-1][1])
+        assert [r.status for r in out[:5]] == ["unconfirmed"] + ["localized"] * 4
+        if recovers:
+            assert err < 1.5 and out[-1].status == "localized"
+        else:
+            assert err > 50.0

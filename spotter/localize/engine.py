@@ -10,6 +10,9 @@ GPS-free, the run starts from an acquisition prior (a start a user has: a positi
 spotter.localize.start) or from nothing (kidnapped: global retrieval over the database). Until the filter holds
 a confirmed position the search is a disc of 38·λ + 3·σ around the prior and the first PnP position must lie in
 it; a frame without a filtered position reports its prior (the start, or in GPS mode the fix) as the estimate.
+A GPS-free track is declared lost after `lost_rejections` frames in a row whose PnP positions agree with each
+other but not with the filter, or after `lost_after_s` without a success; it is then re-acquired the same way,
+from the filter's last position with its σ (a window that widens as the time since the loss grows).
 """
 
 from __future__ import annotations
@@ -135,6 +138,7 @@ class Localizer:
         self.pending: tuple[float, np.ndarray] | None = None  # acquisition: a PnP position awaiting confirmation
         self._graph: tuple[tuple[str, ...], StreetGraph, np.ndarray] | None = None
         self.acquire = start if mode == "free" else None
+        self.rejected: list[tuple[float, np.ndarray]] = []  # GPS-free: PnP positions the gate rejected in a row
 
     # ---- per frame -------------------------------------------------------------------------------------
     def process(self, fin: FrameInput) -> FrameResult:
@@ -165,6 +169,9 @@ class Localizer:
             self._predict(fin, self._prediction_motion(fin.t, motion), dt, dt_succ)
             if self.mode == "gps" and fin.gps is not None and self._diverged_from_gps(fin.t, fin.gps):
                 prev = None
+            elif self.mode == "free" and dt_succ > self.cfg.lost_after_s > 0:
+                self._lose_track(fin.t)
+                prev = None
         window = self._window(gps, fin.t)
         ms["filter"] += _ms(tic)
 
@@ -191,6 +198,8 @@ class Localizer:
         ref, tau = self._gate_reference(prev, gps, motion, dt, dt_succ, window)
         if ref is not None and float(np.linalg.norm(z - ref)) > tau:
             self.radius.record(False)
+            if self.mode == "free" and self.kf is not None and self._disowned(fin.t, z):
+                self._lose_track(fin.t)
             ms["filter"] += _ms(tic)
             return self._record(fin, "rejected_by_gate", pnp, attempt.tried, sigma_r, ms, window)
         if self.kf is None and not self._confirmed(fin.t, z):
@@ -203,6 +212,7 @@ class Localizer:
         if fin.odo is not None:
             self.aligner.add_fix(z)
         self.track_est.add(fin.t, float(z[0]), float(z[1]), sigma_r)
+        self.rejected.clear()
         self.t_success = fin.t
         self.heading = pnp.heading_deg
         self.radius.record(True)
@@ -243,6 +253,26 @@ class Localizer:
                 return True
         self.pending = (t, z.copy())
         return False
+
+    def _disowned(self, t: float, z: np.ndarray) -> bool:
+        """GPS-free: whether the last `lost_rejections` PnP positions, all rejected by the gate in a row, agree with
+        each other (each within v_max·Δt + `confirm_radius_m` of this one): a place seen again and again that the
+        filter denies, i.e. the filter is the outlier."""
+        n = self.cfg.lost_rejections
+        self.rejected = [*self.rejected[-(n - 1) :], (t, z.copy())] if n > 1 else [(t, z.copy())]
+        if n <= 0 or len(self.rejected) < n:
+            return False
+        reach = [self.cfg.v_max_mps * (t - t0) + self.cfg.confirm_radius_m for t0, _ in self.rejected]
+        return all(float(np.linalg.norm(z - z0)) <= r for (_, z0), r in zip(self.rejected, reach, strict=True))
+
+    def _lose_track(self, t: float) -> None:
+        """GPS-free: drop the filter and re-acquire from its last position, σ = the filter's σ + v_max·Δt_succ."""
+        sigma = self.kf.sigma_m + self.cfg.v_max_mps * (t - self.t_success)
+        self.acquire = AcquisitionPrior(float(self.kf.x[0]), float(self.kf.x[1]), sigma, t)
+        self.kf = None
+        self.pending = None
+        self.rejected.clear()
+        self.track_est.clear()
 
     def _diverged_from_gps(self, t: float, gps: tuple[float, float, float]) -> bool:
         """Re-acquire (drop the filter, reset the radius and the track) when the GPS fixes disown the filter."""
