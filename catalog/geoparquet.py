@@ -56,5 +56,8 @@ def write_records(records: list[TileRecord], where: Path | BinaryIO) -> None:
 
 def read_records(where: Path | BinaryIO) -> list[TileRecord]:
     """Read the records of a GeoParquet file or stream written by `write_records`."""
-    table = pq.read_table(where, columns=ARROW_SCHEMA.names)
-    return [TileRecord(**row) for row in table.to_pylist()]
+    present = set(pq.read_schema(where).names)
+    if not isinstance(where, Path):
+        where.seek(0)
+    table = pq.read_table(where, columns=[n for n in ARROW_SCHEMA.names if n in present])
+    return [TileRecord(**row) for row in table.to_pylist()]  # a column added later (weights_sha256) takes its default

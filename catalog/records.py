@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass
 from typing import Any
 
@@ -38,6 +39,7 @@ class TileRecord:
     imagery: str  # provider name
     status: str = STATUS_PUBLISHED
     version: int = 0  # catalog version at which this tile was published
+    weights_sha256: str = ""  # JSON {role: sha256} of the weights files / model folders the tile was built with
 
     def to_dict(self) -> dict[str, Any]:
         """The record as a plain dict (the Arrow row)."""
@@ -72,6 +74,7 @@ ARROW_SCHEMA = pa.schema(
         ("imagery", pa.string()),
         ("status", pa.string()),
         ("version", pa.int64()),
+        ("weights_sha256", pa.string()),
     ]
 )
 
@@ -111,4 +114,5 @@ def record_for_tile(
         osm_date=osm_date,
         built_at=str(tile.attrs.get("built_at", "")),
         imagery=imagery,
+        weights_sha256=json.dumps(tile.attrs.get("weights_sha256", {}), sort_keys=True, separators=(",", ":")),
     )

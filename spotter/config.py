@@ -52,6 +52,7 @@ class FeatureConfig:
     mnn_min_cosine: float = 0.82
     descriptor_dtype: str = "int8"
     weights_path: str = ""  # user-supplied weights (superpoint; overrides the wheel's for aliked/disk)
+    matcher_weights_path: str = ""  # LightGlue weights (superpoint needs them; overrides the wheels' for the others)
 
 
 @dataclass(frozen=True)
@@ -81,6 +82,14 @@ class LiftConfig:
     neighbour_radius_m: float = 40.0
     min_baseline_m: float = 0.5
     max_neighbours: int = 4
+    # mask 'langsam': GroundingDINO finds the prompt's boxes, SAM segments them (transformers model folders,
+    # written by save_pretrained; the `models` extra)
+    langsam_detector: str = ""
+    langsam_segmenter: str = ""
+    langsam_prompt: str = "building"
+    # lifting 'depthmap': a metric depth model folder (transformers, e.g. Depth Anything) or a folder of depth maps
+    depth_model: str = ""
+    depth_folder: str = ""
 
 
 @dataclass(frozen=True)
@@ -185,9 +194,13 @@ class SpotterConfig:
         return dataclasses.asdict(self)
 
     def build_dict(self) -> dict[str, Any]:
-        """The sections that shape a tile's content (the localizer's settings do not)."""
+        """The sections that shape a tile's content (the localizer's settings do not), and the sha256 of every
+        weights file or model folder the build uses (other weights, another database)."""
+        from spotter.weights import weights_identity
+
         d = self.to_dict()
         d.pop("localizer")
+        d["weights_sha256"] = weights_identity(self)
         return d
 
     def hash(self) -> str:

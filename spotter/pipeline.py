@@ -28,6 +28,7 @@ from spotter.vision.globaldesc.base import GlobalDescriptor
 from spotter.vision.lift import Lifted, LiftView, WallIndex, get_lifter
 from spotter.vision.lift.neighbours import select_neighbours
 from spotter.vision.masks import FacadeMasker, get_masker
+from spotter.weights import weights_identity
 
 
 @dataclass
@@ -83,6 +84,14 @@ def global_describer(cfg: SpotterConfig, codebook: VladCodebook | None) -> Globa
     return get_global(cfg.global_desc.backend, **kwargs)
 
 
+def config_mask_options(cfg: SpotterConfig) -> dict[str, Any]:
+    """The configuration's inputs of the mask backend: langsam's model folders and prompt (others take none)."""
+    lc = cfg.lift
+    if lc.mask != "langsam":
+        return {}
+    return {"detector": lc.langsam_detector, "segmenter": lc.langsam_segmenter, "prompt": lc.langsam_prompt}
+
+
 def extract_view(
     extractor: LocalFeatureExtractor, image: np.ndarray, mask: np.ndarray | None, cfg: SpotterConfig
 ) -> tuple[Features, Features]:
@@ -130,7 +139,8 @@ def build_tile(
     """Build one tile from its viewpoints; `source` is {osm_sha256, osm_date, imagery} for the catalog.
 
     `extractor`/`matcher` default to the configured backends; `mask_options`/`lift_options` reach backends
-    that take user inputs (langsam checkpoint/model, depthmap folder/model).
+    that take user inputs (langsam checkpoint/model, depthmap folder/model) and default to the configuration's
+    (langsam model folders, depthmap lift.depth_model / lift.depth_folder).
     """
     key = TileKey.parse(tile_id)
     run = effective_config(cfg, map is not None)
@@ -138,7 +148,8 @@ def build_tile(
     walls = WallIndex.from_map(map) if map is not None else None
     extractor = extractor or default_extractor(run)
     matcher = matcher or default_matcher(run)
-    masker: FacadeMasker = get_masker(lc.mask, walls, lc.max_depth_m, **(mask_options or {}))
+    options = config_mask_options(run) if mask_options is None else mask_options
+    masker: FacadeMasker = get_masker(lc.mask, walls, lc.max_depth_m, **options)
     lifter = get_lifter(lc.depth, run, walls, matcher, **(lift_options or {}))
     describer = global_describer(run, codebook)
     clock = _Clock()
@@ -213,6 +224,7 @@ def build_tile(
         "mask_backend": lc.mask,
         "depth_backend": lc.depth,
         "codebook_id": codebook.id if codebook is not None and run.global_desc.backend == "vlad" else "",
+        "weights_sha256": weights_identity(run),
         "descriptor_dtype": run.features.descriptor_dtype,
         "source": dict(source),
         "built_at": datetime.now(UTC).isoformat(timespec="seconds"),

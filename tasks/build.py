@@ -69,7 +69,7 @@ def build_one_tile(
     cat = Catalog(catalog_dir)
     mapdata = load_map(region, cfg)
     provider = make_region_provider(region, cfg, cat.root / "cache" / "imagery")
-    codebook = _codebook(str(cat.codebook_path(codebook_id)))
+    codebook = _codebook(str(cat.codebook_path(codebook_id))) if codebook_id else None  # "": netvlad needs none
     graph = tile_graph(mapdata, TileKey.parse(tile_id), cfg.tiles.halo_m)
     source = {
         "osm_name": mapdata.source.name,

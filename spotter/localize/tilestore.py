@@ -17,6 +17,7 @@ import numpy as np
 from spotter.errors import InputError
 from spotter.geo import TileKey
 from spotter.tiles.bundle import BundleTrust
+from spotter.tiles.identity import check_tile_identity
 from spotter.tiles.schema import TileData
 from spotter.tiles.source import TileSource
 from spotter.vision.features.base import Features
@@ -121,6 +122,14 @@ class TileStore:
         self._features: dict[tuple[str, int], Features] = {}
         self._index: tuple[tuple[str, ...], ViewIndex] | None = None
         self.loads = 0
+        self.weights: dict[str, str] = {}  # role -> sha256 of the localizer's own weights (see `require`)
+        self.codebook_id = ""
+
+    def require(self, weights: dict[str, str], codebook_id: str = "") -> None:
+        """Refuse (InputError, one line) tiles built with other weights or another codebook than these: the
+        header tile now, every other tile as it loads."""
+        self.weights, self.codebook_id = dict(weights), codebook_id
+        check_tile_identity(self.header(), self.weights, self.codebook_id)
 
     @classmethod
     def open(cls, path: str | Path, cache_size: int = 9, trust: BundleTrust | None = None) -> TileStore:
@@ -164,6 +173,7 @@ class TileStore:
         if tile_id not in self.keys:
             raise InputError(f"tile {tile_id} is not in the database")
         data = self.source.read_tile(tile_id)
+        check_tile_identity({**data.attrs, "tile_id": tile_id}, self.weights, self.codebook_id)
         self.loads += 1
         self._tiles[tile_id] = data
         while len(self._tiles) > self.cache_size:

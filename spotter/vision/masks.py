@@ -1,8 +1,9 @@
 """Facade masks keyed by name: which pixels of a crop are building facade, so features land on facades.
 
 `map` (default) rasterises the OSM walls of known height within range into the crop; `sim` uses the
-simulator's instance labels; `none` keeps everything; `langsam` runs a user-supplied text-prompted
-segmentation model ("building") whose weights come from a local checkpoint the user gives (none ship).
+simulator's instance labels; `none` keeps everything; `langsam` segments what a text prompt ("building") names:
+GroundingDINO + SAM from local transformers folders (`spotter.vision.grounded_sam`), or a user's model object
+with a local checkpoint (no weights ship).
 """
 
 from __future__ import annotations
@@ -172,7 +173,14 @@ def _langsam(
     checkpoint: str | Path = "",
     model: Any = None,
     prompt: str = "building",
+    detector: str | Path = "",
+    segmenter: str | Path = "",
 ) -> FacadeMasker:
+    """GroundingDINO + SAM from local model folders (`detector`, `segmenter`), else the user's model object."""
+    if detector or segmenter or not (checkpoint or model):
+        from spotter.vision.grounded_sam import GroundedSamMask
+
+        return GroundedSamMask(detector, segmenter, prompt)
     return LangSamMask(checkpoint, model, prompt)
 
 
@@ -185,5 +193,6 @@ MASKS.add("langsam", _langsam)
 
 
 def get_masker(name: str, walls: WallIndex | None = None, max_depth_m: float = 80.0, **options: Any) -> FacadeMasker:
-    """A facade-mask backend by name; `options` reach langsam (checkpoint=, model=, prompt=)."""
+    """A facade-mask backend by name; `options` reach langsam (detector= and segmenter= model folders, or
+    checkpoint= and model=; prompt=)."""
     return MASKS.get(name, walls, max_depth_m, **options)

@@ -199,6 +199,11 @@ def get_matcher(name: str, features: str, **kwargs: Any) -> Matcher:
 
 
 def matcher_from_config(cfg: Any) -> Matcher:
-    """The matcher a FeatureConfig names (mnn gets its min_cosine from `mnn_min_cosine`)."""
-    kwargs = {"min_cosine": cfg.mnn_min_cosine} if cfg.matcher == "mnn" else {}
+    """The matcher a FeatureConfig names (mnn gets its min_cosine from `mnn_min_cosine`, lightglue its weights from
+    `matcher_weights_path` when set)."""
+    kwargs: dict[str, Any] = {}
+    if cfg.matcher == "mnn":
+        kwargs["min_cosine"] = cfg.mnn_min_cosine
+    elif cfg.matcher == "lightglue" and cfg.matcher_weights_path:
+        kwargs["weights_path"] = cfg.matcher_weights_path
     return get_matcher(cfg.matcher, cfg.backend, **kwargs)

@@ -38,6 +38,16 @@ def _depthmap(
     folder: str | Path | None = None,
     model: DepthModel | None = None,
 ) -> Lifter:
+    """Depth from `folder`/`model` when given, else from the config (lift.depth_folder or lift.depth_model)."""
+    if folder is None and model is None:
+        if cfg.lift.depth_model and cfg.lift.depth_folder:
+            raise InputError("lifting 'depthmap' takes one of lift.depth_model or lift.depth_folder, not both")
+        if cfg.lift.depth_model:
+            from spotter.vision.lift.depth_model import TransformersDepth
+
+            model = TransformersDepth(cfg.lift.depth_model)
+        elif cfg.lift.depth_folder:
+            folder = cfg.lift.depth_folder
     return DepthMapLifter(cfg.lift.max_depth_m, folder=folder, model=model)
 
 
@@ -56,5 +66,6 @@ LIFTERS.add("sim", _sim)
 def get_lifter(
     name: str, cfg: SpotterConfig, walls: WallIndex | None = None, matcher: Matcher | None = None, **options: Any
 ) -> Lifter:
-    """A lifting backend by name; `options` reach backends that take extra inputs (depthmap: folder= or model=)."""
+    """A lifting backend by name; `options` reach backends that take extra inputs (depthmap: folder= or model=,
+    else the config's lift.depth_folder / lift.depth_model)."""
     return LIFTERS.get(name, cfg, walls, matcher, **options)
