@@ -22,7 +22,7 @@ from spotter.errors import InputError
 from spotter.fileio import file_lock
 from spotter.geo import Projector, TileKey
 from spotter.tiles.bundle import BundleSource, BundleTrust
-from spotter.tiles.schema import SCHEMA_VERSION, VIEWPOINT_FIELDS, TileData, TileGraph
+from spotter.tiles.schema import VIEWPOINT_FIELDS, TileData, TileGraph
 from spotter.tiles.store import write_tile
 
 EPSG = 32631
@@ -259,7 +259,7 @@ def test_refuses_unknown_schema_version(cat, root_json, tmp_path):
         tuf_repo.publish_metadata(cat.root)
     write_bundle(cat, cat.records(), tmp_path / "s.bundle")
     assert refusal(tmp_path / "s.bundle", BundleTrust(root=root_json)) == (
-        f"bundle s.bundle: tile {TIDS[0]} has unknown schema_version 7 (this reader supports {SCHEMA_VERSION})"
+        f"bundle s.bundle: tile {TIDS[0]} has unknown schema_version 7 (this reader supports 1, 2)"
     )
 
 

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from spotter.errors import InputError
-from spotter.tiles.schema import VIEWPOINT_FIELDS, TileData, TileGraph
+from spotter.tiles import pq
+from spotter.tiles.schema import SCHEMA_VERSION, VIEWPOINT_FIELDS, TileData, TileGraph
 from spotter.tiles.store import read_tile, read_tile_header, tile_filename, write_tile
 
 
@@ -113,7 +114,7 @@ def test_header_reads_only_attributes(tmp_path):
     with zipfile.ZipFile(buf, "w") as out:
         out.writestr("zarr.json", src.read("zarr.json"))
     head = read_tile_header(buf.getvalue())
-    assert head["tile_id"] == tile.tile_id and head["schema_version"] == 1
+    assert head["tile_id"] == tile.tile_id and head["schema_version"] == SCHEMA_VERSION
     assert read_tile_header(path) == head
 
 
@@ -135,7 +136,7 @@ def test_unknown_schema_version_is_refused(tmp_path):
     tile = make_tile()
     write_tile(tile, tmp_path)
     blob = _with_schema_version(tmp_path / tile_filename(tile.tile_id), 7)
-    msg = "tile 32635_1540_26688_250: unknown schema_version 7 (this reader supports 1)"
+    msg = "tile 32635_1540_26688_250: unknown schema_version 7 (this reader supports 1, 2)"
     with pytest.raises(InputError) as e1:
         read_tile(blob)
     assert str(e1.value) == msg
@@ -181,7 +182,7 @@ def test_bad_csr_and_dtype_are_input_errors(tmp_path):
     tile.kp_offsets[-1] = 99
     with pytest.raises(InputError, match="kp_offsets is not a CSR index over 12 keypoints"):
         write_tile(tile, tmp_path)
-    with pytest.raises(InputError, match="descriptor dtype must be one of float16, int8, got 'int4'"):
+    with pytest.raises(InputError, match="descriptor dtype must be one of float16, int8, pq8, pq16, pq32, got 'int4'"):
         write_tile(make_tile(), tmp_path, descriptor_dtype="int4")
     with pytest.raises(InputError, match="tile file not found"):
         read_tile(tmp_path / "missing.zarr.zip")
@@ -215,3 +216,55 @@ def test_crash_mid_write_leaves_no_visible_tile(tmp_path):
     assert not list(tmp_path.glob("*.zarr.zip"))
     leftovers = [p.name for p in tmp_path.iterdir()]
     assert leftovers and all(n.startswith(".") and n.endswith(".tmp") for n in leftovers)
+
+
+def _clustered(tile: TileData, centres: int = 200, noise: float = 0.02, seed: int = 1) -> np.ndarray:
+    """Give the tile descriptors drawn around a few hundred unit centres, as real descriptors cluster; returns
+    each descriptor's centre."""
+    rng = np.random.default_rng(seed)
+    c = rng.normal(size=(centres, tile.kp_desc.shape[1]))
+    c /= np.linalg.norm(c, axis=1, keepdims=True)
+    label = rng.integers(0, centres, len(tile.kp_desc))
+    d = c[label] + rng.normal(scale=noise, size=tile.kp_desc.shape)
+    tile.kp_desc = (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float16)
+    return label
+
+
+def test_pq_decode_concatenates_each_subvectors_centroid():
+    centroids = np.arange(2 * 256 * 3, dtype=np.float32).reshape(2, 256, 3)
+    codes = np.array([[0, 255], [7, 1]], dtype=np.uint8)
+    want = np.array([[0, 1, 2, 768 + 765, 768 + 766, 768 + 767], [21, 22, 23, 768 + 3, 768 + 4, 768 + 5]])
+    np.testing.assert_array_equal(pq.decode(codes, centroids), want)
+
+
+def test_pq16_tile_stores_16_bytes_per_descriptor_and_keeps_nearest_neighbours(tmp_path):
+    tile = make_tile(per_vp=(1500, 1000, 1500))
+    label = _clustered(tile)
+    q8, p16 = tmp_path / "a.zarr.zip", tmp_path / "b.zarr.zip"
+    write_tile(tile, q8, descriptor_dtype="int8")
+    write_tile(tile, p16, descriptor_dtype="pq16")
+    assert read_tile_header(p16)["descriptor_dtype"] == "pq16"
+    codes = read_tile(p16, dequantize=False).kp_desc
+    assert codes.dtype == np.uint8 and codes.shape == (4000, 16)
+    back = read_tile(p16).kp_desc.astype(np.float32)
+    assert back.shape == (4000, 64)
+    # a query near a stored descriptor still finds one of its cluster by the dot product with the decoded
+    # descriptors (PQ's asymmetric distance), as it does in full precision
+    rng = np.random.default_rng(2)
+    idx = rng.choice(4000, 300, replace=False)
+    q = tile.kp_desc[idx].astype(np.float32) + rng.normal(scale=0.02, size=(300, 64))
+    found = label[np.argmax(q @ back.T, axis=1)]
+    assert np.mean(found == label[idx]) >= 0.95
+
+    def desc_bytes(path):
+        z = zipfile.ZipFile(path)
+        return sum(i.compress_size for i in z.infolist() if i.filename.startswith(("kp_desc/", "pq_centroids/")))
+
+    assert desc_bytes(p16) < 0.4 * desc_bytes(q8)
+
+
+def test_pq_on_too_few_descriptors_stores_int8(tmp_path):
+    tile = make_tile()  # 12 descriptors: too few to learn 256 centroids
+    write_tile(tile, tmp_path, descriptor_dtype="pq16")
+    head = read_tile_header(tmp_path / tile_filename(tile.tile_id))
+    assert head["descriptor_dtype"] == "int8"

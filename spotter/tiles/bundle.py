@@ -30,7 +30,7 @@ from urllib import parse
 from spotter.errors import InputError
 from spotter.fileio import atomic_write_bytes
 from spotter.tiles.layout import CODEBOOKS_DIR, TILES_DIR, codebook_relpath
-from spotter.tiles.schema import SCHEMA_VERSION, TileData
+from spotter.tiles.schema import SCHEMA_VERSION, TileData, readable_schema, readable_schemas_text
 
 # Everything a corrupt or truncated zip can raise while its directory or a member is read.
 _ZIP_ERRORS = (zipfile.BadZipFile, EOFError, OSError, ValueError, NotImplementedError, struct.error, zlib.error)
@@ -267,11 +267,11 @@ class BundleSource:
             if target is None or not name.startswith((f"{TILES_DIR}/", f"{CODEBOOKS_DIR}/")):
                 raise self._refused("not signed by the repository", name)
             schema = target.custom.get("schema_version", SCHEMA_VERSION) if name.startswith(TILES_DIR) else None
-            if schema is not None and schema != SCHEMA_VERSION:
+            if schema is not None and not readable_schema(schema):
                 tid = target.custom.get("tile_id")
                 raise InputError(
                     f"bundle {self.path.name}: tile {tid} has unknown schema_version {schema} "
-                    f"(this reader supports {SCHEMA_VERSION})"
+                    f"(this reader supports {readable_schemas_text()})"
                 )
             try:
                 with self._zip.open(name) as fh:

@@ -15,7 +15,7 @@ from typing import Any
 
 from spotter.errors import InputError
 from spotter.fileio import sha256_bytes
-from spotter.tiles.schema import SCHEMA_VERSION, TileData
+from spotter.tiles.schema import SCHEMA_VERSION, TileData, readable_schema, readable_schemas_text
 
 STORE_JSON = "store.json"
 STORE_FORMAT = "spotter-device-store"
@@ -73,8 +73,9 @@ class DeviceStoreSource:
 
     def _tile_bytes(self, tile_id: str) -> bytes:
         schema = self.store["tiles"].get(tile_id, {}).get("custom", {}).get("schema_version", SCHEMA_VERSION)
-        if schema != SCHEMA_VERSION:
-            raise InputError(f"tile {tile_id} has schema_version {schema} (this reader supports {SCHEMA_VERSION})")
+        if not readable_schema(schema):
+            readable = readable_schemas_text()
+            raise InputError(f"tile {tile_id} has schema_version {schema} (this reader supports {readable})")
         return self._read("tiles", tile_id)
 
     def tile_header(self, tile_id: str) -> dict[str, Any]:

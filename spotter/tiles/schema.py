@@ -13,7 +13,19 @@ from typing import Any
 
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: descriptors may be product-quantised ('pqM' dtypes, `spotter.tiles.pq`)
+READABLE_SCHEMA_VERSIONS = (1, 2)
+
+
+def readable_schema(version: object) -> bool:
+    """Whether this reader can read tiles of `version`."""
+    return version in READABLE_SCHEMA_VERSIONS
+
+
+def readable_schemas_text() -> str:
+    """The readable versions as an error message names them: '1, 2'."""
+    return ", ".join(str(v) for v in READABLE_SCHEMA_VERSIONS)
+
 
 VIEWPOINT_FIELDS = {
     "id": "U",
@@ -52,7 +64,7 @@ class TileData:
     global_desc: np.ndarray  # [V,D] float16, L2-normalised
     kp_offsets: np.ndarray  # [V+1] int64
     kp_xy: np.ndarray  # [N,2] float32
-    kp_desc: np.ndarray  # [N,Dl] float16 (or int8 when quantised)
+    kp_desc: np.ndarray  # [N,Dl] float16 (raw int8 or pq codes when read without dequantising)
     kp_xyz: np.ndarray  # [N,3] float32, relative to origin
     kp_conf: np.ndarray  # [N] float32
     graph: TileGraph

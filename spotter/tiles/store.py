@@ -25,10 +25,18 @@ from zarr.storage import MemoryStore, ZipStore
 
 from spotter.errors import InputError
 from spotter.fileio import atomic_path, sha256_file
-from spotter.tiles.schema import SCHEMA_VERSION, VIEWPOINT_FIELDS, TileData, TileGraph
+from spotter.tiles import pq
+from spotter.tiles.schema import (
+    SCHEMA_VERSION,
+    VIEWPOINT_FIELDS,
+    TileData,
+    TileGraph,
+    readable_schema,
+    readable_schemas_text,
+)
 
 TILE_SUFFIX = ".zarr.zip"
-DESCRIPTOR_DTYPES = ("float16", "int8")
+DESCRIPTOR_DTYPES = ("float16", "int8", "pq8", "pq16", "pq32")
 # Rows per chunk for the per-keypoint arrays; each array is then a single shard (one zip member).
 KEYPOINT_CHUNK_ROWS = 8192
 _NUMERIC_SHUFFLE = {1: "bitshuffle", 2: "shuffle", 4: "shuffle", 8: "shuffle"}
@@ -58,8 +66,9 @@ def write_tile(tile: TileData, path: Path, descriptor_dtype: str | None = None) 
     """Write a tile atomically and return the sha256 of the written file.
 
     `path` is the destination file, or an existing folder (the file is then `<tile_id>.zarr.zip` in it).
-    `descriptor_dtype` is float16 (default, or `tile.attrs["descriptor_dtype"]`) or int8 (quantised with
-    one scale per tile, stored in the attributes).
+    `descriptor_dtype` is float16 (default, or `tile.attrs["descriptor_dtype"]`), int8 (quantised with
+    one scale per tile, stored in the attributes) or pqM (M bytes per descriptor with the tile's own product
+    quantiser, see `spotter.tiles.pq`; a tile with too few descriptors to train one is stored int8).
     """
     path = Path(path)
     if path.is_dir():
@@ -68,13 +77,15 @@ def write_tile(tile: TileData, path: Path, descriptor_dtype: str | None = None) 
     if dtype not in DESCRIPTOR_DTYPES:
         raise InputError(f"descriptor dtype must be one of {', '.join(DESCRIPTOR_DTYPES)}, got '{dtype}'")
     _check_shapes(tile)
-    desc, scale = _encode_descriptors(tile.kp_desc, dtype)
+    if pq.subvectors(dtype) and len(tile.kp_desc) < pq.MIN_TRAINING:
+        dtype = "int8"
+    desc, scale, centroids = _encode_descriptors(tile.kp_desc, dtype)
     attrs = _structural_attrs(tile, desc, dtype, scale)
     with atomic_path(path) as tmp:
         tmp.unlink()  # ZipStore creates the file itself
         store = ZipStore(tmp, mode="w")
         try:
-            _write_group(store, tile, desc, attrs)
+            _write_group(store, tile, desc, centroids, attrs)
         finally:
             store.close()
         digest = sha256_file(tmp)
@@ -116,6 +127,8 @@ def _read_group(group: zarr.Group, dequantize: bool) -> TileData:
     desc = _load(group["kp_desc"])
     if dequantize and attrs["descriptor_dtype"] == "int8":
         desc = (desc.astype(np.float32) * np.float32(attrs["descriptor_scale"])).astype(np.float16)
+    elif dequantize and pq.subvectors(attrs["descriptor_dtype"]):
+        desc = pq.decode(desc, _load(group["pq_centroids"]).astype(np.float32)).astype(np.float16)
     gr = group["graph"]
     graph = TileGraph(
         node_id=_load(gr["node_id"]),
@@ -191,9 +204,10 @@ def _checked_attrs(group: zarr.Group) -> dict[str, Any]:
 
 def _check_version(attrs: dict[str, Any]) -> None:
     version = attrs.get("schema_version")
-    if version != SCHEMA_VERSION:
+    if not readable_schema(version):
         tid = attrs.get("tile_id", "?")
-        raise InputError(f"tile {tid}: unknown schema_version {version} (this reader supports {SCHEMA_VERSION})")
+        readable = readable_schemas_text()
+        raise InputError(f"tile {tid}: unknown schema_version {version} (this reader supports {readable})")
 
 
 def _load(arr: zarr.Array) -> np.ndarray:
@@ -218,13 +232,18 @@ def _check_shapes(tile: TileData) -> None:
             raise InputError(f"tile {tile.tile_id}: viewpoint field '{name}' missing or not {v} long")
 
 
-def _encode_descriptors(desc: np.ndarray, dtype: str) -> tuple[np.ndarray, float]:
+def _encode_descriptors(desc: np.ndarray, dtype: str) -> tuple[np.ndarray, float, np.ndarray | None]:
+    """(stored descriptors, int8 scale, pq centroids or None) of the tile's descriptors in `dtype`."""
     if dtype == "float16":
-        return np.asarray(desc, dtype=np.float16), 1.0
+        return np.asarray(desc, dtype=np.float16), 1.0, None
+    m = pq.subvectors(dtype)
+    if m:
+        codes, centroids = pq.train_and_encode(desc, m)
+        return codes, 1.0, centroids.astype(np.float16)
     d = np.asarray(desc, dtype=np.float32)
     peak = float(np.abs(d).max()) if d.size else 0.0
     scale = peak / 127.0 if peak > 0 else 1.0
-    return np.clip(np.round(d / scale), -127, 127).astype(np.int8), scale
+    return np.clip(np.round(d / scale), -127, 127).astype(np.int8), scale, None
 
 
 def _structural_attrs(tile: TileData, desc: np.ndarray, dtype: str, scale: float) -> dict[str, Any]:
@@ -246,7 +265,9 @@ def _structural_attrs(tile: TileData, desc: np.ndarray, dtype: str, scale: float
     return json.loads(json.dumps(attrs))  # fail early (here) on attributes that are not JSON
 
 
-def _write_group(store: ZipStore, tile: TileData, desc: np.ndarray, attrs: dict[str, Any]) -> None:
+def _write_group(
+    store: ZipStore, tile: TileData, desc: np.ndarray, centroids: np.ndarray | None, attrs: dict[str, Any]
+) -> None:
     group = zarr.create_group(store, zarr_format=3, attributes=attrs)
     vp = group.create_group("viewpoints")
     for name, kind in VIEWPOINT_FIELDS.items():
@@ -256,6 +277,8 @@ def _write_group(store: ZipStore, tile: TileData, desc: np.ndarray, attrs: dict[
     _put(group, "kp_offsets", np.asarray(tile.kp_offsets, dtype=np.int64))
     _put(group, "kp_xy", np.asarray(tile.kp_xy, dtype=np.float32))
     _put(group, "kp_desc", desc)
+    if centroids is not None:
+        _put(group, "pq_centroids", centroids)
     _put(group, "kp_xyz", np.asarray(tile.kp_xyz, dtype=np.float32))
     _put(group, "kp_conf", np.asarray(tile.kp_conf, dtype=np.float32))
     gr = group.create_group("graph")
