@@ -1,9 +1,14 @@
 """`multiview` lifting: triangulate each keypoint from its matches in neighbouring posed views.
 
-Per neighbour, matched pairs are triangulated with cv2.triangulatePoints and kept when both
-reprojection errors are small, the point is in front of both cameras within range and the rays
-have enough parallax; a keypoint seen by several neighbours takes the median of the estimates that
-agree with it. The default for a folder of posed photos with no map.
+Per neighbour, the neighbour is first re-posed relative to the view from the matches (`relpose`: the reported
+street-view poses of two crops differ by about a metre and a degree), then the essential matrix's inlier matches
+are triangulated with cv2.triangulatePoints and kept when both reprojection errors are small, the point is in
+front of both cameras within range and the rays have enough parallax; a keypoint seen by several neighbours
+takes the median of the estimates that agree with it. The default for a folder of posed photos with no map.
+
+With street-view crops every 30 m (4 or 8 headings per pano) few pairs see the same facade: most mutual-nearest
+matches between them are look-alike facades, which the re-posing rejects, so few points come out
+(docs/bench/lifting.json); it needs imagery whose neighbouring crops overlap.
 """
 
 from __future__ import annotations
@@ -14,8 +19,9 @@ import cv2
 import numpy as np
 
 from spotter.camera import Camera
-from spotter.vision.features.base import Matcher
+from spotter.vision.features.base import Matcher, Matches
 from spotter.vision.lift.base import Lifted, LiftView
+from spotter.vision.lift.relpose import refine_neighbour
 
 
 def projection_matrix(camera: Camera) -> np.ndarray:
@@ -75,12 +81,14 @@ class MultiviewLifter:
         max_reproj_px: float = 2.0,
         min_parallax_deg: float = 1.0,
         max_deviation_m: float = 1.0,
+        refine_poses: bool = True,
     ) -> None:
         self.matcher = matcher
         self.max_depth_m = max_depth_m
         self.max_reproj_px = max_reproj_px
         self.min_parallax_deg = min_parallax_deg
         self.max_deviation_m = max_deviation_m
+        self.refine_poses = refine_poses
 
     def lift(self, view: LiftView, neighbours: Sequence[LiftView]) -> Lifted:
         n = len(view.features)
@@ -92,11 +100,20 @@ class MultiviewLifter:
             m = self.matcher.match(view.features, nb.features, size0, size1)
             if len(m) == 0:
                 continue
+            uv0, uv1 = view.features.keypoints[m.idx0], nb.features.keypoints[m.idx1]
+            cam1 = nb.crop.camera
+            if self.refine_poses:
+                refined = refine_neighbour(view.crop.camera, uv0, cam1, uv1)
+                if refined is None:
+                    continue
+                cam1, inliers = refined
+                m = Matches(m.idx0[inliers], m.idx1[inliers], np.asarray(m.confidence)[inliers])
+                uv0, uv1 = uv0[inliers], uv1[inliers]
             xyz, ok, conf = triangulate_pair(
                 view.crop.camera,
-                view.features.keypoints[m.idx0],
-                nb.crop.camera,
-                nb.features.keypoints[m.idx1],
+                uv0,
+                cam1,
+                uv1,
                 self.max_reproj_px,
                 self.min_parallax_deg,
                 self.max_depth_m,
