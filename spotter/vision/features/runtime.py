@@ -26,13 +26,21 @@ def torch_threads() -> int:
 
 
 def configure_torch() -> None:
-    """Set torch's intra-op thread count once per process (Dask workers each set their own via the env var)."""
+    """Set torch's intra-op thread count once per process (Dask workers each set their own via the env var), and
+    BLAS (numpy's OpenBLAS) to one thread.
+
+    The BLAS calls here are small products between torch calls (mutual nearest neighbours, VLAD): BLAS threads of
+    their own only compete with torch's for the same cores, and on busy cores they made each product several
+    times slower (1024x2048x64: 33 ms on one thread, 89 ms on two, at load 16 on 2 cores).
+    """
     global _THREADS_SET
     if _THREADS_SET:
         return
     import torch
+    from threadpoolctl import threadpool_limits
 
     torch.set_num_threads(torch_threads())
+    threadpool_limits(1, user_api="blas")
     _THREADS_SET = True
 
 
