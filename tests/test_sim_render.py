@@ -117,3 +117,13 @@ def test_render_is_deterministic(renderer):
     cam = _camera(-3.0, -10.0, 2.5, 10.0, 5.0)
     a, b = renderer.render(cam), Renderer(box_city()).render(cam)
     assert np.array_equal(a.rgb, b.rgb) and np.array_equal(a.instance, b.instance)
+
+
+def test_ground_texture_is_made_once_per_map_and_seed_and_is_read_only(renderer):
+    again = Renderer(box_city())  # the same map and seed, loaded anew (as each tile of a build does)
+    assert again.ground_levels[0] is renderer.ground_levels[0]
+    with pytest.raises(ValueError, match="read-only"):
+        again.ground_levels[0][0, 0, 0] = 0
+    other = box_city()
+    other.seed += 1
+    assert Renderer(other).ground_levels[0] is not renderer.ground_levels[0]

@@ -15,14 +15,50 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import shapely
 
 from spotter.camera import Camera
+from spotter.fileio import sha256_bytes
+from spotter.mapdata import MapData
 from spotter.sim.appearance import NEUTRAL, Appearance
 from spotter.sim.city import SimCity
 from spotter.sim.occluders import Occluder, occluder_quads
 from spotter.sim.textures import facade_texture, ground_texture
 
 SKY, GROUND = -1, -2
+GroundLevels = tuple[list[np.ndarray], tuple[float, float, float, float], float]
+_GROUND_KEEP = 2  # ground pyramids kept per process: each is up to 4096x4096 RGBA plus two smaller levels
+_ground: OrderedDict[str, GroundLevels] = OrderedDict()
+_ground_lock = threading.Lock()
+
+
+def _roads_key(mapdata: MapData, origin: np.ndarray, seed: int) -> str:
+    """What the ground texture depends on: every road's geometry and tag, the junctions, origin and seed."""
+    parts = [np.asarray(origin, np.float64).tobytes(), str(seed).encode()]
+    for _, _, d in mapdata.roads.edges(data=True):
+        parts += [shapely.to_wkb(d["geometry"]), str(d.get("highway")).encode()]
+    for n, d in mapdata.roads.nodes(data=True):
+        parts.append(f"{d['x']!r},{d['y']!r},{mapdata.roads.degree(n)}".encode())
+    return sha256_bytes(b"|".join(parts))
+
+
+def ground_levels(mapdata: MapData, origin: np.ndarray, seed: int) -> GroundLevels:
+    """The ground texture (full, 1/2 and 1/4 scale, read-only), its extent and pixels per metre, made once per
+    process and map: it takes seconds of CPU, and every tile a build worker renders needs the same one."""
+    key = _roads_key(mapdata, origin, seed)
+    with _ground_lock:
+        if key in _ground:
+            _ground.move_to_end(key)
+            return _ground[key]
+    tex, ext, ppm = ground_texture(mapdata, origin, seed)
+    levels = [tex, cv2.pyrDown(tex), cv2.pyrDown(cv2.pyrDown(tex))]
+    for level in levels:
+        level.flags.writeable = False
+    with _ground_lock:
+        _ground[key] = (levels, ext, ppm)
+        while len(_ground) > _GROUND_KEEP:
+            _ground.popitem(last=False)
+    return levels, ext, ppm
 
 
 @dataclass
@@ -79,9 +115,7 @@ class Renderer:
         starts = np.repeat(first, np.diff(np.r_[first, len(self.wall_building)]))
         self.wall_key = np.arange(len(self.wall_building)) - starts  # wall index within its building
         self.party = _party_walls(city, walls.p0, walls.p1, self.wall_normal, self.wall_building)
-        tex, ext, gppm = ground_texture(city.map, self.origin, city.seed)
-        self.ground_levels = [tex, cv2.pyrDown(tex), cv2.pyrDown(cv2.pyrDown(tex))]
-        self.ground_extent, self.ground_ppm = ext, gppm
+        self.ground_levels, self.ground_extent, self.ground_ppm = ground_levels(city.map, self.origin, city.seed)
         self._cache: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
         self._cache_bytes, self._cache_limit = 0, int(cache_mb * 2**20)
         self._lock = threading.Lock()
