@@ -7,7 +7,8 @@ front of both cameras within range and the rays have enough parallax; a keypoint
 takes the median of the estimates that agree with it. The default for a folder of posed photos with no map.
 
 With street-view crops every 30 m (4 or 8 headings per pano) few pairs see the same facade: most mutual-nearest
-matches between them are look-alike facades, which the re-posing rejects, so few points come out
+matches between them are look-alike facades, which neither the re-posing nor the reprojection check accepts, so
+few points come out
 (docs/bench/lifting.json); it needs imagery whose neighbouring crops overlap.
 """
 
@@ -102,10 +103,9 @@ class MultiviewLifter:
                 continue
             uv0, uv1 = view.features.keypoints[m.idx0], nb.features.keypoints[m.idx1]
             cam1 = nb.crop.camera
-            if self.refine_poses:
-                refined = refine_neighbour(view.crop.camera, uv0, cam1, uv1)
-                if refined is None:
-                    continue
+            # re-posed where the matches determine it; else the reported poses and their reprojection check
+            refined = refine_neighbour(view.crop.camera, uv0, cam1, uv1) if self.refine_poses else None
+            if refined is not None:
                 cam1, inliers = refined
                 m = Matches(m.idx0[inliers], m.idx1[inliers], np.asarray(m.confidence)[inliers])
                 uv0, uv1 = uv0[inliers], uv1[inliers]

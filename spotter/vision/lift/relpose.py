@@ -18,7 +18,7 @@ import numpy as np
 from spotter.camera import Camera, Pose
 
 # Sanity bounds on the refined pair against the reported one: beyond them the essential matrix found a wrong
-# solution (look-alike facades, too few true matches) and the pair is not used.
+# solution (look-alike facades, too few true matches) and the reported poses stay.
 MAX_ROTATION_CHANGE_DEG = 5.0
 MAX_BASELINE_TURN_DEG = 15.0
 MIN_INLIERS = 15
@@ -61,7 +61,7 @@ def refine_neighbour(
     """cam1 re-posed relative to cam0 from matched pixels, and the essential matrix's inlier mask [M].
 
     None when there are too few matches or the solution strays from the reported relative pose beyond the
-    sanity bounds (then the caller leaves that neighbour out).
+    sanity bounds (the caller then keeps the reported poses).
     """
     p0 = _normalised(cam0, np.asarray(uv0, np.float64))
     p1 = _normalised(cam1, np.asarray(uv1, np.float64))
