@@ -30,6 +30,24 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.timeout(SLOW_TIMEOUT_S))
 
 
+@pytest.fixture(scope="session", autouse=True)
+def one_prefect_server(request, tmp_path_factory):
+    """One Prefect API for every in-process build and refresh of a run that includes slow tests.
+
+    Without PREFECT_API_URL each `run_build` starts and stops an embedded `prefect server start` of its own
+    (about 18 s on quiet cores, 82 s at load 30 on 2 cores), a dozen times in the suite. With it configured they
+    take the product's other documented path (the configured API). The embedded server stays covered: the
+    tests that run `spotter build` as a subprocess drop PREFECT_API_URL from its environment.
+    """
+    if os.environ.get("PREFECT_API_URL") or not any(i.get_closest_marker("slow") for i in request.session.items):
+        yield None
+        return
+    from spotter.flows.runtime import prefect_api
+
+    with prefect_api(tmp_path_factory.mktemp("prefect-home")) as api:
+        yield api
+
+
 @dataclass
 class CliResult:
     code: int
