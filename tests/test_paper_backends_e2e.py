@@ -135,3 +135,43 @@ def test_paper_backends_build_and_localize_through_the_cli(world, run_cli):
         res = run_cli("localize", "--db", cat, "--sequence", seq, "--mode", "gps", "--out", out, "--config", bad)
         assert res.code == 2 and len(res.err.strip().splitlines()) == 1, res.err
         assert f"was built with other {role} weights (sha256 {expected[role][:12]})" in res.err
+
+
+def test_aliked_lightglue_from_the_wheel_with_a_vlad_codebook(world, run_cli):
+    from spotter.vision.features.lightglue_weights import lightglue_wheel_file
+
+    root, city, seq = world
+    sections = {
+        "features": {"backend": "aliked", "matcher": "lightglue"},
+        "global_desc": {"clusters": 8, "pca_dim": 0, "codebook_samples": 2000, "codebook_images": 3},
+    }
+    conf = root / "aliked.yaml"
+    cfg = SpotterConfig.from_dict(_write_config(conf, sections))
+    cat = root / "cat-aliked"
+    built = json.loads(
+        _ok(
+            run_cli("build", "--region", city, "--imagery", "sim", "--catalog", cat, "--workers", 1, "--config", conf)
+        ).out
+    )
+    assert built["failed"] == {} and built["codebook_id"] and built["viewpoints"] == 3
+    expected = {
+        "features": sha256_file(lightglue_wheel_file("aliked-n16.pth", "aliked")),
+        "matcher": sha256_file(lightglue_wheel_file("aliked_lightglue.pth", "lightglue for aliked")),
+    }
+    catalog = Catalog.open(cat)
+    (rec,) = catalog.records()
+    tile = read_tile(catalog.tile_path(rec.tile_id))
+    assert tile.attrs["weights_sha256"] == expected and json.loads(rec.weights_sha256) == expected
+    assert rec.codebook_id == tile.attrs["codebook_id"] == built["codebook_id"] and rec.config_hash == cfg.hash()
+    assert tile.kp_desc.shape[1] == 128 and tile.global_desc.shape == (3, 8 * 128)
+
+    out = root / "traj-aliked.csv"
+    _ok(run_cli("localize", "--db", cat, "--sequence", seq, "--mode", "gps", "--out", out, "--config", conf))
+    with open(out, newline="") as fh:
+        assert [int(r["frame"]) for r in csv.DictReader(fh)] == list(range(10))
+
+    other = ck.lightglue_checkpoint(root / "other-aliked-lightglue.pth", features="aliked", seed=1)
+    bad = root / "other-matcher.yaml"
+    _write_config(bad, {**sections, "features": {**sections["features"], "matcher_weights_path": str(other)}})
+    res = run_cli("localize", "--db", cat, "--sequence", seq, "--mode", "gps", "--out", out, "--config", bad)
+    assert res.code == 2 and f"was built with other matcher weights (sha256 {expected['matcher'][:12]})" in res.err
