@@ -458,3 +458,23 @@ def test_free_mode_loses_and_reacquires_the_track(world, tile, jump_m, frames_af
             assert err < 1.5 and out[-1].status == "localized"
         else:
             assert err > 50.0
+
+
+def test_free_mode_carries_a_lost_track_along_the_odometry(world, tile):
+    """15 s of blank frames with odometry: the track is lost after 8 s without a success, and the re-acquisition
+    prior (the reported estimate) keeps following the aligned odometry instead of freezing where the loss was."""
+    replay = Replay()
+    frames, truth = walk(world, replay, 110)
+    black = np.zeros((360, 640, 3), np.uint8)
+    loc = make_localizer(tile, replay, "free", start=AcquisitionPrior(truth[0][0], truth[0][1], 3.0))
+    out, tracking = [], []
+    for k, t, img in frames:
+        out.append(loc.process(FrameInput(str(k), t, black if 25 <= k < 100 else img, None, (1.4 * 0.2, 0.0))))
+        tracking.append(loc.kf is not None)
+    assert loc.aligner.rotation is not None and out[24].status == "localized"
+    assert {r.status for r in out[25:100]} == {"predicted_only"}
+    # lost once 8 s have passed since the success at frame 24 (t = 4.8 s), i.e. from t > 12.8 s = frame 65
+    assert tracking[:65] == [False] + [True] * 64 and not any(tracking[65:100])
+    err = [math.hypot(r.easting - C[0], r.northing - C[1]) for r, C in zip(out, truth, strict=True)]
+    assert max(err[25:100]) < 1.5  # frozen at the loss, frame 99 would be 0.28 m x 33 frames = 9 m off
+    assert out[-1].status == "localized" and err[-1] < 1.0

@@ -164,6 +164,8 @@ class Localizer:
         motion = self.motion_est.estimate() if self.mode == "gps" else GpsMotion(None, None)
         if fin.odo is not None:
             self.aligner.step(*fin.odo)
+            if self.acquire is not None and self.kf is None and self.aligner.rotation is not None:
+                self.acquire = self.acquire.moved(self.aligner.to_world(*fin.odo))
         prev = None if self.kf is None else self.kf.x.copy()
         if self.kf is not None:
             self._predict(fin, self._prediction_motion(fin.t, motion), dt, dt_succ)

@@ -60,6 +60,11 @@ class AcquisitionPrior:
         """The prior with t0 set to `t` when it had none."""
         return self if self.t is not None else AcquisitionPrior(self.easting, self.northing, self.sigma_m, t)
 
+    def moved(self, displacement: np.ndarray) -> AcquisitionPrior:
+        """The prior carried along by a displacement in UTM (aligned odometry while the track is being re-acquired)."""
+        d = np.asarray(displacement, float)
+        return AcquisitionPrior(self.easting + float(d[0]), self.northing + float(d[1]), self.sigma_m, self.t)
+
     def sigma_at(self, t: float, v_max_mps: float) -> float:
         """σ at time t: the start's σ grown by how far a walker gets since it held."""
         return self.sigma_m + v_max_mps * abs(t - (self.t if self.t is not None else t))
