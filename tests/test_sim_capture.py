@@ -93,6 +93,19 @@ def test_sim_provider_fetch_returns_snapped_crop_with_truth(city):
         SimProvider(city, epsg=32635)
 
 
+def test_the_sim_provider_is_reused_for_its_city_and_renders_as_a_fresh_one(city):
+    from spotter.imagery import make_provider
+
+    first = make_provider("sim", region=city, epsg=32631)
+    assert make_provider("sim", region=city, epsg=32631) is first  # one renderer per city and process
+    panos = first.sim.panos[10:13]
+    vps = [Viewpoint(f"s{k}", p.easting, p.northing, 30.0 * k, 10.0, 90.0, 96, 64, False) for k, p in enumerate(panos)]
+    reused = [first.fetch(vp).image for vp in reversed(vps)][::-1]  # a used provider, asked in another order
+    fresh = SimProvider(city, epsg=32631)
+    for vp, image in zip(vps, reused, strict=True):
+        assert np.array_equal(fresh.fetch(vp).image, image)
+
+
 def test_a_saved_city_captures_like_the_built_one(city, sim, tmp_path):
     city.save(tmp_path / "c")
     loaded = StreetViewSim(SimCity.load(tmp_path / "c"), seed=0)

@@ -32,12 +32,23 @@ def shared_limiter(cache_dir: Path | None, name: str, rate_per_s: float):
     return SharedTokenBucket(cache_dir / f"rate-{name}.bucket", rate_per_s)
 
 
+# The last sim provider of this process, with the city object and EPSG it was made for.
+_LAST_SIM: list[tuple[Any, int | None, ImageryProvider]] = []
+
+
 def _sim(region: Any, epsg: int | None, cache_dir: Path | None, cfg: SpotterConfig) -> ImageryProvider:
+    """The simulator over `region`; the same provider again for the same city object (the region's city is
+    cached per process): its renderer's ground texture alone costs ~5 CPU-s, and a build asks for a provider in
+    every tile task. Every crop is rendered from seeds of its own (pano, wall, edge), so reuse changes no image."""
     from spotter.imagery.sim import SimProvider
 
     if region is None:
         raise InputError("imagery 'sim' needs a simulated city (use --region, not --osm)")
-    return SimProvider(region, epsg=epsg, seed=0)
+    if _LAST_SIM and _LAST_SIM[0][0] is region and _LAST_SIM[0][1] == epsg:
+        return _LAST_SIM[0][2]
+    provider = SimProvider(region, epsg=epsg, seed=0)
+    _LAST_SIM[:] = [(region, epsg, provider)]
+    return provider
 
 
 def _gsv(region: Any, epsg: int | None, cache_dir: Path | None, cfg: SpotterConfig) -> ImageryProvider:
