@@ -30,6 +30,9 @@ def _load(kind: str, folder: str) -> tuple[Any, Any]:
     tf = _transformers()
     model_cls = tf.GroundingDinoForObjectDetection if kind == "detector" else tf.SamModel
     try:
+        found = tf.AutoConfig.from_pretrained(folder, local_files_only=True).model_type
+        if found != model_cls.config_class.model_type:
+            raise ValueError(f"its config.json holds a {found} model")
         model = model_cls.from_pretrained(folder, local_files_only=True)
         processor = tf.AutoProcessor.from_pretrained(folder, local_files_only=True)
     except (OSError, ValueError) as exc:

@@ -59,12 +59,14 @@ def superpoint_net() -> Any:
 
 
 def _build(weights: Path) -> Any:
+    from spotter.vision.checkpoints import state_dict_mismatch
+
     net = superpoint_net()
-    try:
-        net.load_state_dict(load_state_dict(weights))
-    except (RuntimeError, KeyError) as exc:
-        first = str(exc).splitlines()[0]
-        raise InputError(f"{weights} is not a SuperPoint state dict: {first}") from exc
+    state = load_state_dict(weights)
+    problem = state_dict_mismatch(net, state)
+    if problem:
+        raise InputError(f"{weights} is not a SuperPoint state dict: {problem}")
+    net.load_state_dict(state)
     return net.eval()
 
 

@@ -86,11 +86,13 @@ def _build(path: Path) -> Any:
         raise InputError(f"{path} is not a NetVLAD state dict (no pool.centroids)")
     clusters = int(state["pool.centroids"].shape[0])
     pca_dim = int(state["WPCA.0.weight"].shape[0]) if "WPCA.0.weight" in state else None
+    from spotter.vision.checkpoints import state_dict_mismatch
+
     net = netvlad_net(clusters, pca_dim)
-    try:
-        net.load_state_dict(state)
-    except RuntimeError as exc:
-        raise InputError(f"{path} does not fit NetVLAD-VGG16: {str(exc).splitlines()[0]}") from exc
+    problem = state_dict_mismatch(net, state)
+    if problem:
+        raise InputError(f"{path} does not fit NetVLAD-VGG16: {problem}")
+    net.load_state_dict(state)
     return net.eval()
 
 
