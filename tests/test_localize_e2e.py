@@ -1,7 +1,8 @@
 """Done-when of issue 7, end to end on the simulator: city -> database -> sequences -> localize -> evaluate.
 
-GPS mode with σ = 0 reaches R@5 m >= 80 %; with σ = 30 m the mean APE rises by at most 30 %; GPS-free mode from a
-known start reaches R@10 m >= 80 %. Everything runs through the CLI as a user would.
+GPS mode with σ = 0 reaches R@5 m >= 80 %; with σ = 30 m the mean APE rises by at most 30 %; GPS-free mode from its
+default start (the sequence's first GPS fix with its σ, here 0 m; never the ground truth) reaches R@10 m >= 80 %.
+Everything runs through the CLI as a user would.
 
 These are issue 7's targets for the localizer's logic, checked in the ideal world (`--map-error none`: exact
 map and pano poses). In the honest `typical` world they are not met today (this session's demo: SpotterGPS
@@ -94,10 +95,9 @@ def chain(tmp_path_factory):
     )
     seqs = {0: _one_sequence(out)}
     seqs[30] = with_gps_noise(seqs[0], root / "seq30", 30.0, seed=SEED)
-    truth = read_ground_truth(_gt(seqs[0]))
     catalog = root / "catalog"
     run("build", "--region", city, "--imagery", "sim", "--catalog", catalog, "--workers", 1)
-    return {"root": root, "catalog": catalog, "seqs": seqs, "start": f"{truth[0].lat},{truth[0].lon}"}
+    return {"root": root, "catalog": catalog, "seqs": seqs}
 
 
 def _localize_and_score(run_cli, chain, name, seq, *extra):
@@ -146,6 +146,7 @@ def test_gps_mode_sigma30_mean_ape_rises_at_most_30_percent(run_cli, chain, gps0
     assert s30["ape_mean"] <= 1.30 * gps0["ape_mean"]
 
 
-def test_gps_free_mode_from_known_start(run_cli, chain):
-    s = _localize_and_score(run_cli, chain, "free", chain["seqs"][0], "--mode", "free", "--start", chain["start"])
+def test_gps_free_mode_from_the_first_gps_fix(run_cli, chain):
+    # the default start: the sequence's first GPS fix with its σ; no later fix is used
+    s = _localize_and_score(run_cli, chain, "free", chain["seqs"][0], "--mode", "free")
     assert s["r10"] >= 0.80
