@@ -266,3 +266,29 @@ def test_the_reference_extraction_is_timed_on_this_machine():
 
     ms = reference_ms(rounds=1)
     assert ms is not None and 0.0 < ms < 600_000.0
+
+
+def test_gps_free_start_record_and_which_variants_a_method_runs_on(tmp_path):
+    from test_localize_io import make_sequence
+
+    from spotter.bench.methods import start_record, suite_methods
+    from spotter.bench.runner import NATIVE, _runs_on
+
+    proj = Projector(32631)
+    e0, n0 = 430_000.0, 4_590_000.0
+    gts = []
+    for i, (de, sigma) in enumerate(((3.0, 4.0), (0.0, 6.0))):
+        lat, lon = proj.to_latlon(e0 + de, n0 + 4.0)  # the first fix, 5 m and 4 m from the truth
+        folder = make_sequence(tmp_path / f"s{i}", [f"0,0.0,frames/0000.png,{lat},{lon},{sigma},,"])
+        tlat, tlon = proj.to_latlon(e0, n0)
+        (folder / "gt.csv").write_text(f"frame,t,lat,lon\n0,0.0,{tlat},{tlon}\n")
+        gts.append(folder / "gt.csv")
+    rec = start_record("default", gts)
+    assert rec["kind"] == "first_gps_fix" and rec["sigma_m"] == 5.0 and rec["sequences"] == 2
+    assert rec["offset_m"] == pytest.approx(4.5, abs=1e-3)
+    assert start_record("none", gts) == {"kind": "none", "sigma_m": None, "offset_m": None, "sequences": 2}
+    methods = suite_methods(["xfeat"])
+    free, kidnapped, gps = methods["Spotter"], methods["Spotter (kidnapped)"], methods["SpotterGPS"]
+    assert _runs_on(free, NATIVE, "sigma-30") and _runs_on(free, "sigma-30", "sigma-30")
+    assert not _runs_on(free, "sigma-5", "sigma-30") and not _runs_on(kidnapped, "sigma-30", "sigma-30")
+    assert _runs_on(gps, "sigma-5", "sigma-30")
