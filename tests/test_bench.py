@@ -201,9 +201,10 @@ def test_smoke_suite_end_to_end_and_reused(run_cli, tmp_path):
     starts = {name: s.pop("start") for name, s in data["methods"].items() if "start" in s}
     for s in data["methods"].values():
         _check_scores(s)
-    # GPS-free Spotter starts from the sequence's first GPS fix with its σ (GPS_MEDIUM: 4 m), never the truth
+    # GPS-free Spotter starts from the sequence's first GPS fix with the σ that fix reports, never the truth
+    first_fix = next(f.gps for f in read_sequence(out / "sequences" / "helsinki-tiny" / "seq_000").frames if f.gps)
     assert set(starts) == {"Spotter", "Spotter (kidnapped)"}
-    assert starts["Spotter"]["kind"] == "first_gps_fix" and starts["Spotter"]["sigma_m"] == 4.0
+    assert starts["Spotter"]["kind"] == "first_gps_fix" and starts["Spotter"]["sigma_m"] == first_fix.sigma_m
     assert 0.0 < starts["Spotter"]["offset_m"] < 40.0 and starts["Spotter"]["sequences"] == 1
     assert starts["Spotter (kidnapped)"] == {"kind": "none", "sigma_m": None, "offset_m": None, "sequences": 1}
     gps = data["methods"]["SpotterGPS"]
