@@ -71,7 +71,8 @@ def triangulate_pair(
 
 
 class MultiviewLifter:
-    """Triangulation from matches with neighbouring views of known pose."""
+    """Triangulation from matches with neighbouring posed views; `refine_poses` re-poses each neighbour against
+    the view first (`relpose`), for reported poses with metre and degree errors."""
 
     name = "multiview"
 
