@@ -293,15 +293,18 @@ def test_free_mode_locks_on_from_a_coarse_start(world, tile, offset):
 
 
 def test_free_mode_start_window_gates_then_widens(world, tile):
-    """A confident start (σ 2 m) 60 m from the camera: PnP positions beyond 38·λ + 3σ are rejected while the start
-    is held as the estimate; each failure widens λ (×1.3) until the window reaches the true place and locks on."""
+    """A confident start (σ 2 m) 35 m ahead of the camera: a PnP position farther than 3σ + v_max·Δt + 22 m from
+    the start is rejected while the start is held as the estimate; the gate widens at v_max (2.5 m/s) while the
+    walker (1.4 m/s) nears the start, until the true place is inside it (Δt > 1.8 s, frame 9) and it locks on."""
     replay = Replay()
-    frames, truth = walk(world, replay, 4)
-    start = AcquisitionPrior(truth[0][0] + 60.0, truth[0][1], 2.0)
+    frames, truth = walk(world, replay, 20)
+    start = AcquisitionPrior(truth[0][0] + 35.0, truth[0][1], 2.0)
     loc = make_localizer(tile, replay, "free", start=start)
     out = [loc.process(FrameInput(str(k), t, img, None)) for k, t, img in frames]
-    assert [r.status for r in out] == ["rejected_by_gate", "rejected_by_gate", "unconfirmed", "localized"]
-    assert all((r.easting, r.northing) == (start.easting, start.northing) for r in out[:3])
+    first = next(k for k, r in enumerate(out) if r.status != "rejected_by_gate")
+    assert 8 <= first <= 10 and out[first].status == "unconfirmed"
+    assert all((r.easting, r.northing) == (start.easting, start.northing) for r in out[: first + 1])
+    assert {r.status for r in out[first + 1 :]} == {"localized"}
     assert math.hypot(out[-1].easting - truth[-1][0], out[-1].northing - truth[-1][1]) < 1.0
 
 
@@ -437,17 +440,17 @@ def kidnap_walk(world: World, replay: Replay, n_before: int, n_after: int, jump_
 
 
 @pytest.mark.parametrize(
-    "jump_m, frames_after, lost_cfg",
+    "jump_m, frames_after",
     [
-        (60.0, 30, {"lost_rejections": 0}),  # the true place is seen and gated: four rejections in a row at one place
-        (100.0, 30, {"lost_rejections": 0}),
-        (150.0, 60, {"lost_after_s": 0.0}),  # out of every window: 8 s without a success, then a widening search
+        (60.0, 30),  # the true place is seen and gated: four rejections in a row at one place
+        (100.0, 30),
+        (110.0, 60),  # a window that reaches it only after it widens
     ],
 )
-def test_free_mode_loses_and_reacquires_the_track(world, tile, jump_m, frames_after, lost_cfg):
+def test_free_mode_loses_and_reacquires_the_track(world, tile, jump_m, frames_after):
     """A GPS-free track whose filter is left behind: with lost-track detection the localizer re-acquires the
     camera's true place; with that rule off (the paper's engine) it never does."""
-    for cfg, recovers in ((LocalizerConfig(), True), (LocalizerConfig(**lost_cfg), False)):
+    for cfg, recovers in ((LocalizerConfig(), True), (LocalizerConfig(lost_rejections=0, lost_after_s=0.0), False)):
         replay = Replay()
         frames, truth = kidnap_walk(world, replay, 5, frames_after, jump_m)
         loc = make_localizer(tile, replay, "free", start=AcquisitionPrior(truth[0][0], truth[0][1], 3.0), cfg=cfg)

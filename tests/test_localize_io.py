@@ -167,7 +167,7 @@ def test_start_defaults_to_the_first_gps_fix_and_never_the_ground_truth(tmp_path
     start = resolve_start(parse_start(None), seq)
     assert (start.kind, start.lat, start.lon, start.sigma_m, start.t) == ("first_gps_fix", 41.39, 2.16, 7.5, 0.2)
     prior = start.prior(32631)
-    assert prior.sigma_m == 7.5 and prior.t == 0.2 and prior.sigma_at(0.0, 2.5) == pytest.approx(8.0)
+    assert prior.sigma_m == 7.5 and prior.t == 0.2 and prior.growth_m(0.0, 2.5) == pytest.approx(0.5)
     no_gps = read_sequence(make_sequence(tmp_path / "nogps", ["0,0.0,frames/0000.png"], header="frame,t,image"))
     assert resolve_start(parse_start(None), no_gps).kind == "none"
     kidnapped = resolve_start(parse_start(" None "), seq)

@@ -8,8 +8,9 @@ Every frame gets a record with a status; nothing here stops a run.
 
 GPS-free, the run starts from an acquisition prior (a start a user has: a position with its σ, see
 spotter.localize.start) or from nothing (kidnapped: global retrieval over the database). Until the filter holds
-a confirmed position the search is a disc of 38·λ + 3·σ around the prior and the first PnP position must lie in
-it; a frame without a filtered position reports its prior (the start, or in GPS mode the fix) as the estimate.
+a confirmed position the search is a disc of 38·λ + 3·σ + v_max·Δt around the prior and the first PnP position
+must lie within 3·σ + v_max·Δt + 22 m of it; a frame without a filtered position reports its prior (the start,
+or in GPS mode the fix) as the estimate.
 A GPS-free track is declared lost after `lost_rejections` frames in a row whose PnP positions agree with each
 other but not with the filter, or after `lost_after_s` without a success; it is then re-acquired the same way,
 from the filter's last position with its σ (a window that widens as the time since the loss grows).
@@ -201,7 +202,7 @@ class Localizer:
         if ref is not None and float(np.linalg.norm(z - ref)) > tau:
             self.radius.record(False)
             if self.mode == "free" and self.kf is not None and self._disowned(fin.t, z):
-                self._lose_track(fin.t)
+                self._lose_track(fin.t, z)
             ms["filter"] += _ms(tic)
             return self._record(fin, "rejected_by_gate", pnp, attempt.tried, sigma_r, ms, window)
         if self.kf is None and not self._confirmed(fin.t, z):
@@ -267,9 +268,12 @@ class Localizer:
         reach = [self.cfg.v_max_mps * (t - t0) + self.cfg.confirm_radius_m for t0, _ in self.rejected]
         return all(float(np.linalg.norm(z - z0)) <= r for (_, z0), r in zip(self.rejected, reach, strict=True))
 
-    def _lose_track(self, t: float) -> None:
-        """GPS-free: drop the filter and re-acquire from its last position, σ = the filter's σ + v_max·Δt_succ."""
+    def _lose_track(self, t: float, seen: np.ndarray | None = None) -> None:
+        """GPS-free: drop the filter and re-acquire from its last position, σ = the filter's σ + v_max·Δt_succ, widened
+        to reach `seen` (the place the rejected PnP positions agreed on) when given."""
         sigma = self.kf.sigma_m + self.cfg.v_max_mps * (t - self.t_success)
+        if seen is not None:
+            sigma += float(np.linalg.norm(seen - self.kf.x)) / max(self.cfg.start_sigma_k, 1e-9)
         self.acquire = AcquisitionPrior(float(self.kf.x[0]), float(self.kf.x[1]), sigma, t)
         self.kf = None
         self.pending = None
@@ -323,8 +327,9 @@ class Localizer:
         if self.kf is not None:
             return SearchWindow(self.kf.x.copy(), self.radius.radius(None), along_streets=True)
         if self.acquire is not None:
-            sigma = self.acquire.sigma_at(t, self.cfg.v_max_mps)
-            return SearchWindow(self.acquire.centre, self.radius.radius_acquire(sigma))
+            sigma, growth = self.acquire.sigma_m, self.acquire.growth_m(t, self.cfg.v_max_mps)
+            gate = self.cfg.start_sigma_k * sigma + growth + self.cfg.gate_margin_m
+            return SearchWindow(self.acquire.centre, self.radius.radius_acquire(sigma, growth), gate_m=gate)
         return None
 
     def _gate_reference(
@@ -341,8 +346,8 @@ class Localizer:
             if prev is not None:
                 return prev, tau
             return (np.array(gps[:2]) if gps is not None else None), tau
-        if prev is None and window is not None:
-            return window.centre, window.radius_m
+        if prev is None and window is not None and window.gate_m is not None:
+            return window.centre, window.gate_m
         return prev, gate_threshold_free(self.cfg, dt_succ)
 
     def _attempt(self, feats, gdesc, window: SearchWindow | None, motion: GpsMotion, ms: dict[str, float]) -> _Attempt:

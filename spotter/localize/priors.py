@@ -32,9 +32,9 @@ class SearchRadius:
         else:
             self.scale = min(self.cfg.lambda_max, self.scale * self.cfg.lambda_failure)
 
-    def radius_acquire(self, sigma_m: float) -> float:
-        """GPS-free without a track: r = 38·λ + k·σ of the acquisition prior (k = `start_sigma_k`)."""
-        return self.cfg.radius_free_m * self.scale + self.cfg.start_sigma_k * sigma_m
+    def radius_acquire(self, sigma_m: float, growth_m: float) -> float:
+        """GPS-free without a track: r = 38·λ + k·σ + growth of the acquisition prior (k = `start_sigma_k`)."""
+        return self.cfg.radius_free_m * self.scale + self.cfg.start_sigma_k * sigma_m + growth_m
 
     def reset(self) -> None:
         """Back to λ_init (a re-acquisition starts the search as wide as the first frame's)."""
@@ -46,9 +46,9 @@ class AcquisitionPrior:
     """Where a GPS-free run searches while it holds no track: a position (UTM metres) with its 1-σ error at time t.
 
     Not in the paper (whose GPS-free run starts from a known position): the σ of a start a user has (the first GPS
-    fix, a typed-in position) widens the search window, r = 38·λ + k·σ(t), and the same window bounds where the
-    first PnP position may lie. σ(t) = σ + v_max·|t − t0|: the user may have walked since the start held. t0 None
-    means the first frame's time (set by `anchored`).
+    fix, a typed-in position) widens the search window, r = 38·λ + k·σ + v_max·|t − t0| (the user may have walked
+    since the start held), and the first PnP position must lie within k·σ + v_max·|t − t0| + m_PnP of the start.
+    t0 None means the first frame's time (set by `anchored`).
     """
 
     easting: float
@@ -65,9 +65,9 @@ class AcquisitionPrior:
         d = np.asarray(displacement, float)
         return AcquisitionPrior(self.easting + float(d[0]), self.northing + float(d[1]), self.sigma_m, self.t)
 
-    def sigma_at(self, t: float, v_max_mps: float) -> float:
-        """σ at time t: the start's σ grown by how far a walker gets since it held."""
-        return self.sigma_m + v_max_mps * abs(t - (self.t if self.t is not None else t))
+    def growth_m(self, t: float, v_max_mps: float) -> float:
+        """How far a walker gets from the start between the time it held and t."""
+        return v_max_mps * abs(t - (self.t if self.t is not None else t))
 
     @property
     def centre(self) -> np.ndarray:
@@ -81,6 +81,7 @@ class SearchWindow:
     centre: np.ndarray
     radius_m: float
     along_streets: bool = False
+    gate_m: float | None = None  # acquisition: how far from the centre a first PnP position may lie
 
 
 @dataclass(frozen=True)
