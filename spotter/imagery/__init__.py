@@ -38,8 +38,9 @@ _LAST_SIM: list[tuple[Any, int | None, ImageryProvider]] = []
 
 def _sim(region: Any, epsg: int | None, cache_dir: Path | None, cfg: SpotterConfig) -> ImageryProvider:
     """The simulator over `region`; the same provider again for the same city object (the region's city is
-    cached per process): its renderer's ground texture alone costs ~5 CPU-s, and a build asks for a provider in
-    every tile task. Every crop is rendered from seeds of its own (pano, wall, edge), so reuse changes no image."""
+    cached per process): a build asks for a provider in every tile task, and the reused renderer keeps the facade
+    textures it has drawn (the ground texture is shared per process anyway, `spotter.sim.render.ground_levels`).
+    Every crop is rendered from seeds of its own (pano, wall, edge), so reuse changes no image."""
     from spotter.imagery.sim import SimProvider
 
     if region is None:
