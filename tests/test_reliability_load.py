@@ -20,6 +20,7 @@ from __future__ import annotations
 import csv
 import math
 import resource
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -201,6 +202,14 @@ def test_ten_thousand_real_frames_localized_with_flat_memory_and_a_bounded_tile_
     assert rss[N_FRAMES] - rss[2000] < MAX_RSS_GROWTH_MIB, rss
 
 
+@dataclass
+class EmptyTile:
+    """What the store reads of a tile here: its id and attributes (checked for the weights' identity)."""
+
+    tile_id: str
+    attrs: dict = field(default_factory=dict)
+
+
 class GridSource:
     """An 8 x 8 grid of 100 m tile ids whose reads are counted (the store never looks inside a tile here)."""
 
@@ -210,9 +219,9 @@ class GridSource:
     def tile_ids(self) -> list[str]:
         return [f"32631_{4300 + i}_{45900 + j}_100" for i in range(8) for j in range(8)]
 
-    def read_tile(self, tile_id: str) -> str:
+    def read_tile(self, tile_id: str) -> EmptyTile:
         self.reads += 1
-        return tile_id
+        return EmptyTile(tile_id)
 
 
 def test_tile_cache_never_exceeds_its_bound_while_walking_a_grid():
@@ -223,7 +232,7 @@ def test_tile_cache_never_exceeds_its_bound_while_walking_a_grid():
         for x in np.arange(10.0, 790.0, 10.0):
             e = 430_000 + (x if row % 2 == 0 else 800.0 - x)
             for tid in store.tile_ids_around(e, 4_590_000 + 50.0 + 100.0 * row, 60.0):  # up to 6 tiles
-                assert store.tile(tid) == tid
+                assert store.tile(tid).tile_id == tid
                 seen.add(tid)
                 assert len(store.cached_ids) <= 3
     assert len(seen) == 64 and store.loads == source.reads > 64  # every tile visited; evicted ones reloaded
