@@ -43,6 +43,14 @@ def _write_config(path, sections: dict) -> dict:
     return merged
 
 
+def _build(run_cli, root, city, name: str, sections: dict):
+    """`spotter build` of the world's city with these config sections: (config, catalog folder, build summary)."""
+    conf, cat = root / f"{name}.yaml", root / f"cat-{name}"
+    cfg = SpotterConfig.from_dict(_write_config(conf, sections))
+    res = run_cli("build", "--region", city, "--imagery", "sim", "--catalog", cat, "--workers", 1, "--config", conf)
+    return conf, cfg, cat, json.loads(_ok(res).out)
+
+
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     """The tiny city and one short query sequence through it."""
@@ -87,14 +95,7 @@ def test_paper_backends_build_and_localize_through_the_cli(world, run_cli):
             "depth_model": str(w["depth"]),
         },
     }
-    conf = root / "paper.yaml"
-    cfg = SpotterConfig.from_dict(_write_config(conf, sections))
-    cat = root / "cat"
-    built = json.loads(
-        _ok(
-            run_cli("build", "--region", city, "--imagery", "sim", "--catalog", cat, "--workers", 1, "--config", conf)
-        ).out
-    )
+    conf, cfg, cat, built = _build(run_cli, root, city, "paper", sections)
     assert built["failed"] == {} and built["codebook_id"] == "" and len(built["built"]) == 1
     assert built["viewpoints"] == 3 and built["viewpoint_failures"] == 0
 
@@ -145,14 +146,7 @@ def test_aliked_lightglue_from_the_wheel_with_a_vlad_codebook(world, run_cli):
         "features": {"backend": "aliked", "matcher": "lightglue"},
         "global_desc": {"clusters": 8, "pca_dim": 0, "codebook_samples": 2000, "codebook_images": 3},
     }
-    conf = root / "aliked.yaml"
-    cfg = SpotterConfig.from_dict(_write_config(conf, sections))
-    cat = root / "cat-aliked"
-    built = json.loads(
-        _ok(
-            run_cli("build", "--region", city, "--imagery", "sim", "--catalog", cat, "--workers", 1, "--config", conf)
-        ).out
-    )
+    conf, cfg, cat, built = _build(run_cli, root, city, "aliked", sections)
     assert built["failed"] == {} and built["codebook_id"] and built["viewpoints"] == 3
     expected = {
         "features": sha256_file(lightglue_wheel_file("aliked-n16.pth", "aliked")),
