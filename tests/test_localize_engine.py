@@ -322,6 +322,8 @@ def test_coverage_floor_reaches_the_nearest_viewpoints():
         np.tile([0, 90, 180, 270.0], 6),
         np.zeros((n, 4), np.float32),
         np.full(n, 100),
+        np.zeros(n, int),
+        [""],
     )
     usable = np.ones(n, bool)
     centre = np.array([75.0, 0.0])

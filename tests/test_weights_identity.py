@@ -15,7 +15,6 @@ from spotter.catalog.records import record_for_tile
 from spotter.config import SpotterConfig
 from spotter.errors import InputError
 from spotter.fileio import sha256_file
-from spotter.localize.tilestore import TileStore
 from spotter.tiles.identity import check_tile_identity
 from spotter.vision.matching import LightGlueMatcher, matcher_from_config
 from spotter.weights import localizer_weights, path_sha256, weights_identity
@@ -68,7 +67,7 @@ def test_lightglue_weights_come_from_the_config(tmp_path):
     assert localizer_weights(fcfg, SpotterConfig().global_desc) == {"matcher": sha256_file(lg)}
 
 
-def test_tiles_built_with_other_weights_or_codebook_are_refused():
+def test_tiles_built_with_other_weights_are_refused():
     attrs = {
         "tile_id": "32631_1_2_250",
         "weights_sha256": {"features": "a" * 64, "global": "b" * 64},
@@ -81,40 +80,6 @@ def test_tiles_built_with_other_weights_or_codebook_are_refused():
         r"localizer's \(dddddddddddd\); use the weights the database was built with$",
     ):
         check_tile_identity(attrs, {"features": "a" * 64, "global": "d" * 64})
-    with pytest.raises(
-        InputError, match="^tile 32631_1_2_250 was built with codebook cbA, the localizer describes with cbB$"
-    ):
-        check_tile_identity({**attrs, "codebook_id": "cbA"}, {}, "cbB")
-
-
-class _Source:
-    """Two tiles of two regions with their own codebooks."""
-
-    def __init__(self) -> None:
-        self.tiles = {t.tile_id: t for t in (make_tile("32631_1_2_250"), make_tile("32631_2_2_250", seed=1))}
-        self.tiles["32631_2_2_250"].attrs["codebook_id"] = "cbB"
-
-    def tile_ids(self):
-        return sorted(self.tiles)
-
-    def tile_header(self, tile_id):
-        return {"tile_id": tile_id, **self.tiles[tile_id].attrs}
-
-    def read_tile(self, tile_id):
-        return self.tiles[tile_id]
-
-    def codebook_bytes(self, codebook_id):
-        return b""
-
-
-def test_the_store_refuses_a_tile_of_another_codebook_when_it_loads():
-    store = TileStore(_Source())
-    store.require({}, "cbA")
-    assert store.tile("32631_1_2_250").tile_id == "32631_1_2_250"
-    with pytest.raises(InputError, match="^tile 32631_2_2_250 was built with codebook cbB, the localizer describes"):
-        store.tile("32631_2_2_250")
-    with pytest.raises(InputError, match="^tile 32631_1_2_250 was built with codebook cbA"):
-        TileStore(_Source()).require({}, "cbB")
 
 
 def test_records_carry_the_weights_and_old_catalogs_still_read():

@@ -151,7 +151,7 @@ class Localizer:
         if self.acquire is not None:
             self.acquire = self.acquire.anchored(fin.t)
         gps = fin.gps if self.mode == "gps" else None
-        if gps is None and self.mode == "gps" and self.kf is None:
+        if gps is None and self.mode == "gps" and (self.kf is None or self.cfg.hold_gps_fix):
             gps = self._aged_fix(fin.t)
         dt = 0.0 if self.t_prev is None else fin.t - self.t_prev
         if self.t_success is None:
@@ -199,7 +199,10 @@ class Localizer:
         z = np.array([pnp.easting, pnp.northing])
         sigma_r = measurement_sigma(self.cfg, pnp.rmse_px, pnp.inliers)
         ref, tau = self._gate_reference(prev, gps, motion, dt, dt_succ, window)
-        if ref is not None and float(np.linalg.norm(z - ref)) > tau:
+        post = self.kf.updated(z, sigma_r) if self.kf is not None else None
+        # the paper gates the filtered position ĝ_t⁺ (`gate_on_filtered`); this project the raw PnP position
+        moved = post[0] if post is not None and prev is not None and self.cfg.gate_on_filtered else z
+        if ref is not None and float(np.linalg.norm(moved - ref)) > tau:
             self.radius.record(False)
             if self.mode == "free" and self.kf is not None and self._disowned(fin.t, z):
                 self._lose_track(fin.t, z)
@@ -211,7 +214,7 @@ class Localizer:
         if self.kf is None:
             self.kf = KalmanFilter2D(z, self.cfg.sigma_p0_m)
         else:
-            self.kf.commit(*self.kf.updated(z, sigma_r))
+            self.kf.commit(*post)
         if fin.odo is not None:
             self.aligner.add_fix(z)
         self.track_est.add(fin.t, float(z[0]), float(z[1]), sigma_r)
@@ -247,7 +250,10 @@ class Localizer:
             self.kf.predict(fallback_process_sigma(cfg, dt_succ, dt))
 
     def _confirmed(self, t: float, z: np.ndarray) -> bool:
-        """Acquisition: whether z agrees with the pending PnP position; if not, z becomes the pending one."""
+        """Acquisition: whether z agrees with the pending PnP position; if not, z becomes the pending one (always
+        confirmed with `confirm_window_s` 0: the paper starts the filter on the first accepted localization)."""
+        if self.cfg.confirm_window_s <= 0:
+            return True
         if self.pending is not None:
             t0, z0 = self.pending
             reach = self.cfg.v_max_mps * (t - t0) + self.cfg.confirm_radius_m
@@ -306,11 +312,12 @@ class Localizer:
         return self.track_est.estimate()
 
     def _aged_fix(self, t: float) -> tuple[float, float, float] | None:
-        """Before the filter exists, the latest GPS fix stands in for a missing one, its sigma grown by v_max·age."""
+        """Before the filter exists, the latest GPS fix stands in for a missing one, its sigma grown by v_max·age
+        (`hold_gps_fix`: on every frame without a fix, with the sigma it reported)."""
         if self.last_fix is None:
             return None
         t_fix, e, n, sigma = self.last_fix
-        return e, n, sigma + self.cfg.v_max_mps * (t - t_fix)
+        return e, n, sigma + (0.0 if self.cfg.hold_gps_fix else self.cfg.v_max_mps * (t - t_fix))
 
     def _window(self, gps: tuple[float, float, float] | None, t: float) -> SearchWindow | None:
         """This frame's search window: around the GPS fix (GPS mode), the filter state, or the acquisition prior."""
@@ -329,7 +336,8 @@ class Localizer:
         if self.acquire is not None:
             sigma, growth = self.acquire.sigma_m, self.acquire.growth_m(t, self.cfg.v_max_mps)
             gate = self.cfg.start_sigma_k * sigma + growth + self.cfg.gate_margin_m
-            return SearchWindow(self.acquire.centre, self.radius.radius_acquire(sigma, growth), gate_m=gate)
+            reach = growth if self.cfg.acquire_window_growth else 0.0
+            return SearchWindow(self.acquire.centre, self.radius.radius_acquire(sigma, reach), gate_m=gate)
         return None
 
     def _gate_reference(
@@ -340,7 +348,8 @@ class Localizer:
         if self.mode == "gps":
             # not in the paper: once the filter is tighter than the fix, its own sigma bounds the jump (with σ = 30 m
             # GPS the paper's τ passes look-alike facades 30-50 m from a well-tracked position)
-            sigmas = [s for s in (gps[2] if gps else None, self.kf.sigma_m if self.kf else None) if s is not None]
+            own = self.kf.sigma_m if self.kf and self.cfg.gate_filter_sigma else None
+            sigmas = [s for s in (gps[2] if gps else None, own) if s is not None]
             sigma = min(sigmas, default=0.0)
             tau = gate_threshold_gps(self.cfg, sigma, motion.speed_mps, dt)
             if prev is not None:
@@ -428,12 +437,14 @@ class Localizer:
         """Coarse global retrieval over every tile of the database (streamed through the bounded cache)."""
         k = self.cfg.cold_start_top_k
         best: list[tuple[float, str, int]] = []
+        books: list[str] = []  # the codebook of each entry of `best`: merged across codebooks by rank
         for tid in sorted(self.store.keys):
             tile = self.store.tile(tid)
-            sim = tile.global_desc.astype(np.float32) @ np.asarray(gdesc, np.float32)
+            sim = retrieval.tile_similarities(tile, gdesc)
             for v in np.argsort(-sim)[:k]:
                 best.append((float(sim[v]), tid, int(v)))
-        best = sorted(best, key=lambda b: -b[0])[:k]
+                books.append(str(tile.attrs.get("codebook_id") or ""))
+        best = [best[i] for i in retrieval.rank_order(np.array([b[0] for b in best]), np.array(books))[:k]]
         tiles = sorted({b[1] for b in best})[: self.store.cache_size]
         index = self.store.index(tiles)
         pos = {(index.tiles[index.tile[r]].tile_id, int(index.local[r])): r for r in range(len(index))}

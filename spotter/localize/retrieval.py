@@ -1,11 +1,23 @@
-"""Cascaded candidate retrieval: spatial filter (disc or street-graph region), heading filter, top-K cosine."""
+"""Cascaded candidate retrieval: spatial filter (disc or street-graph region), heading filter, top-K cosine.
+
+Each tile is ranked with its own region's codebook (spotter.localize.codebooks). Cosines of different codebooks
+are not calibrated against each other: how high related and unrelated views score moves with the codebook's
+cluster count, whitening (its dimension is min(pca_dim, rank of the training VLADs), so it varies per region) and
+training data; tests/test_multi_codebook.py shows a whitened codebook's unrelated views scoring ten times higher
+than a plain one's. So candidates of several codebooks are ordered by their rank within
+their own codebook, then by cosine: each region's best view comes first whatever its codebook's scale; within one
+codebook the order is the plain cosine order.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
+from spotter.errors import InputError
+from spotter.localize.codebooks import QueryGlobal
 from spotter.localize.priors import angle_diff_deg
 from spotter.localize.tilestore import ViewIndex
+from spotter.tiles.schema import TileData
 
 
 def spatial_mask(index: ViewIndex, centre: np.ndarray, radius_m: float) -> np.ndarray:
@@ -21,13 +33,51 @@ def heading_mask(index: ViewIndex, heading_deg: float | None, max_dev_deg: float
     return angle_diff_deg(index.heading, heading_deg) <= max_dev_deg
 
 
-def top_k(index: ViewIndex, mask: np.ndarray, query_global: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Rows of the k most similar viewpoints among `mask`, by cosine (descriptors are L2-normalised)."""
+def similarities(index: ViewIndex, rows: np.ndarray, query: QueryGlobal | np.ndarray) -> np.ndarray:
+    """Cosine of each row's descriptor with the query described by that row's codebook (descriptors are
+    L2-normalised); a plain vector `query` serves a single-codebook index only."""
+    if not isinstance(query, QueryGlobal):
+        if len(set(index.codebook[rows].tolist())) > 1:
+            raise InputError("these tiles record several codebooks: rank them with a per-codebook query descriptor")
+        return index.global_desc[rows] @ np.asarray(query, np.float32)
+    sim = np.zeros(len(rows), np.float32)
+    groups = index.codebook[rows]
+    for g in np.unique(groups):
+        sel = groups == g
+        q = query.vector(index.codebook_ids[g])
+        sim[sel] = index.global_desc[rows[sel], : len(q)] @ q
+    return sim
+
+
+def tile_similarities(tile: TileData, query: QueryGlobal | np.ndarray) -> np.ndarray:
+    """Cosine of each of the tile's viewpoints with the query described by the tile's own codebook."""
+    q = query.vector(str(tile.attrs.get("codebook_id") or "")) if isinstance(query, QueryGlobal) else query
+    return tile.global_desc.astype(np.float32) @ np.asarray(q, np.float32)
+
+
+def rank_order(sim: np.ndarray, groups: np.ndarray) -> np.ndarray:
+    """Positions sorted by cosine within one codebook (`groups`: codebook per position); across codebooks by the
+    rank within their own codebook, then by cosine (see the module docstring)."""
+    order = np.argsort(-sim, kind="stable")
+    groups = np.asarray(groups)
+    if len(np.unique(groups)) <= 1:
+        return order
+    rank = np.empty(len(sim), np.int64)
+    for g in np.unique(groups):
+        mine = order[groups[order] == g]
+        rank[mine] = np.arange(len(mine))
+    return np.lexsort((-sim, rank))
+
+
+def top_k(
+    index: ViewIndex, mask: np.ndarray, query_global: QueryGlobal | np.ndarray, k: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of the k most similar viewpoints among `mask`, each scored with its own tile's codebook."""
     rows = np.flatnonzero(mask)
     if len(rows) == 0:
         return rows, np.zeros(0, np.float32)
-    sim = index.global_desc[rows] @ np.asarray(query_global, np.float32)
-    order = np.argsort(-sim, kind="stable")[:k]
+    sim = similarities(index, rows, query_global)
+    order = rank_order(sim, index.codebook[rows])[:k]
     return rows[order], sim[order]
 
 

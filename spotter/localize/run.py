@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import cv2
 
 from spotter.camera import Intrinsics
-from spotter.config import SpotterConfig
+from spotter.config import LocalizerConfig, SpotterConfig
 from spotter.errors import InputError
 from spotter.geo import Projector
+from spotter.localize.codebooks import PerTileVlad
 from spotter.localize.engine import FrameInput, FrameResult, Localizer
 from spotter.localize.sequence import Sequence, read_sequence
 from spotter.localize.start import DEFAULT, Start, resolve_start
@@ -20,28 +22,23 @@ from spotter.vision.globaldesc.base import GlobalDescriptor
 from spotter.weights import localizer_weights
 
 
-def load_describer(store: TileStore, cfg: SpotterConfig) -> GlobalDescriptor:
-    """The global descriptor the database was built with: its VLAD codebook, or the configured NetVLAD weights."""
-    import tempfile
-
+def load_describer(store: TileStore, cfg: SpotterConfig) -> GlobalDescriptor | PerTileVlad:
+    """The global descriptor the database was built with: VLAD with each tile's own codebook (one per region, loaded
+    from the database as tiles need them), or the configured NetVLAD weights."""
     from spotter.vision.globaldesc import get_global
 
     backend = str(store.header().get("global_backend") or cfg.global_desc.backend)
-    if backend != "vlad":
-        weights = cfg.global_desc.weights_path
-        return get_global(backend, **({"weights_path": weights} if weights else {}))
-    # the codebook comes as bytes from a catalog or a bundle; VladCodebook loads from a path
-    with tempfile.TemporaryDirectory(prefix="spotter-codebook-") as tmp:
-        path = Path(tmp) / "codebook.npz"
-        path.write_bytes(store.codebook_bytes())
-        return get_global("vlad", codebook_path=path)
+    if backend == "vlad":
+        return PerTileVlad(store)
+    weights = cfg.global_desc.weights_path
+    return get_global(backend, **({"weights_path": weights} if weights else {}))
 
 
 def build_localizer(
     store: TileStore, seq: Sequence, mode: str, cfg: SpotterConfig, start: str | Start = DEFAULT
 ) -> Localizer:
-    """A Localizer with the feature backend and codebook recorded in the database's tiles; GPS-free it starts from
-    `start` (by default the sequence's first GPS fix, see spotter.localize.start)."""
+    """A Localizer with the feature backend recorded in the database's tiles, ranking each tile with its own codebook;
+    GPS-free it starts from `start` (by default the sequence's first GPS fix, see spotter.localize.start)."""
     import dataclasses
 
     from spotter.vision.features import extractor_from_config
@@ -54,19 +51,54 @@ def build_localizer(
     matcher = matcher_from_config(fcfg)
     describer = load_describer(store, cfg)
     gcfg = dataclasses.replace(cfg.global_desc, backend=str(head.get("global_backend") or cfg.global_desc.backend))
-    store.require(localizer_weights(fcfg, gcfg), describer.id if gcfg.backend == "vlad" else "")
+    store.require(localizer_weights(fcfg, gcfg), gcfg.backend)
     prior = resolve_start(start, seq).prior(store.epsg) if mode == "free" else None
     return Localizer(
         store,
         extractor,
         matcher,
         describer,
-        working_intrinsics(seq.intrinsics, cfg.localizer.query_width),
+        query_camera(seq.intrinsics, head, cfg),
         cfg.localizer,
         mode,
         cfg.features.query_max_keypoints,
         prior,
     )
+
+
+QUERY_SCALES = ("database", "fixed")
+
+
+def database_focal_px(head: dict) -> float | None:
+    """The database's pixel scale: the header tile's `focal_px` (median fx of its crops); None for tiles built
+    before it was recorded, or a value that is not a positive number."""
+    value = head.get("focal_px")
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) or value <= 0:
+        return None
+    return float(value)
+
+
+def query_working_width(intr: Intrinsics, db_focal_px: float | None, lc: LocalizerConfig) -> int:
+    """The width the engine sees the query at. 'database' scale: the width at which the query's fx equals the
+    database's, W * f_db / fx, clipped to [query_width_min, query_width_max] and to the frame's own width (never
+    upscaled); 'fixed' scale, or a database without focal_px: the frame's width, at most query_width."""
+    if lc.query_scale not in QUERY_SCALES:
+        raise InputError(f"localizer.query_scale must be one of {', '.join(QUERY_SCALES)}, got '{lc.query_scale}'")
+    if lc.query_scale == "fixed" or db_focal_px is None:
+        return min(intr.width, lc.query_width)
+    if not 0 < lc.query_width_min <= lc.query_width_max:
+        raise InputError(
+            f"localizer.query_width_min and query_width_max must satisfy 0 < min <= max, got "
+            f"{lc.query_width_min} and {lc.query_width_max}"
+        )
+    matched = round(intr.width * db_focal_px / intr.fx)
+    return min(intr.width, max(lc.query_width_min, min(lc.query_width_max, matched)))
+
+
+def query_camera(intr: Intrinsics, head: dict, cfg: SpotterConfig) -> Intrinsics:
+    """The camera the engine sees the sequence's frames with: at the width `query_working_width` picks for the
+    database whose header tile is `head`."""
+    return working_intrinsics(intr, query_working_width(intr, database_focal_px(head), cfg.localizer))
 
 
 def working_intrinsics(intr: Intrinsics, max_width: int) -> Intrinsics:

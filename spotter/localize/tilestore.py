@@ -21,6 +21,7 @@ from spotter.tiles.identity import check_tile_identity
 from spotter.tiles.schema import TileData
 from spotter.tiles.source import TileSource
 from spotter.vision.features.base import Features
+from spotter.vision.globaldesc.vlad import VladCodebook
 
 
 def open_source(path: str | Path, trust: BundleTrust | None = None) -> TileSource:
@@ -68,8 +69,10 @@ class ViewIndex:
     easting: np.ndarray  # [V] float64
     northing: np.ndarray  # [V] float64
     heading: np.ndarray  # [V] float32 degrees
-    global_desc: np.ndarray  # [V,D] float32
+    global_desc: np.ndarray  # [V,D] float32 (zero-padded to the widest codebook's dimension)
     n_keypoints: np.ndarray  # [V] int, 3D landmarks per viewpoint
+    codebook: np.ndarray  # [V] int index into codebook_ids: the codebook that described the row
+    codebook_ids: list[str]  # distinct codebook ids of the tiles ('' for a codebook-free backend such as netvlad)
 
     def __len__(self) -> int:
         return len(self.tile)
@@ -85,9 +88,14 @@ class ViewIndex:
         if not tiles:
             e = np.zeros(0)
             z = np.zeros(0, int)
-            return cls([], z, z.copy(), e, e.copy(), np.zeros(0, np.float32), np.zeros((0, 0)), z.copy())
+            empty = np.zeros(0, np.float32)
+            return cls([], z, z.copy(), e, e.copy(), empty, np.zeros((0, 0)), z.copy(), z.copy(), [])
         vp = [t.viewpoints for t in tiles]
         n = [t.n_viewpoints for t in tiles]
+        cids = [str(t.attrs.get("codebook_id") or "") for t in tiles]
+        ids = sorted(set(cids))
+        dim = max(t.global_desc.shape[1] for t in tiles)
+        glob = [np.pad(t.global_desc.astype(np.float32), ((0, 0), (0, dim - t.global_desc.shape[1]))) for t in tiles]
         return cls(
             tiles,
             np.repeat(np.arange(len(tiles)), n),
@@ -95,8 +103,10 @@ class ViewIndex:
             np.concatenate([v["easting"] for v in vp]).astype(np.float64),
             np.concatenate([v["northing"] for v in vp]).astype(np.float64),
             np.concatenate([v["heading"] for v in vp]).astype(np.float32),
-            np.concatenate([t.global_desc for t in tiles]).astype(np.float32),
+            np.concatenate(glob),
             np.concatenate([np.diff(t.kp_offsets) for t in tiles]).astype(np.int64),
+            np.repeat([ids.index(c) for c in cids], n).astype(np.int64),
+            ids,
         )
 
 
@@ -123,13 +133,16 @@ class TileStore:
         self._index: tuple[tuple[str, ...], ViewIndex] | None = None
         self.loads = 0
         self.weights: dict[str, str] = {}  # role -> sha256 of the localizer's own weights (see `require`)
-        self.codebook_id = ""
+        self.global_backend = ""  # set by `require`: "vlad" loads each tile's own codebook as the tile loads
+        self._codebooks: dict[str, VladCodebook] = {}
+        self._codebook_ids: list[str] | None = None
 
-    def require(self, weights: dict[str, str], codebook_id: str = "") -> None:
-        """Refuse (InputError, one line) tiles built with other weights or another codebook than these: the
-        header tile now, every other tile as it loads."""
-        self.weights, self.codebook_id = dict(weights), codebook_id
-        check_tile_identity(self.header(), self.weights, self.codebook_id)
+    def require(self, weights: dict[str, str], global_backend: str = "") -> None:
+        """Refuse (InputError, one line) tiles built with other weights or another global descriptor backend than
+        these, and with `vlad` tiles whose codebook the database lacks: the header tile now, every other tile as it
+        loads."""
+        self.weights, self.global_backend = dict(weights), global_backend
+        self._check(self.header())
 
     @classmethod
     def open(cls, path: str | Path, cache_size: int = 9, trust: BundleTrust | None = None) -> TileStore:
@@ -137,16 +150,44 @@ class TileStore:
         return cls(open_source(path, trust), cache_size)
 
     def header(self) -> dict[str, Any]:
-        """Attributes of one tile (all tiles of a database share backends and codebook)."""
-        return self.source.tile_header(sorted(self.keys)[0])
+        """Attributes of one tile (all tiles of a database share backends; each region has its own codebook)."""
+        return {"tile_id": sorted(self.keys)[0], **self.source.tile_header(sorted(self.keys)[0])}
 
-    def codebook_bytes(self) -> bytes:
-        """The global-descriptor codebook the tiles record (codebook_id), as stored."""
-        head = self.header()
-        cid = head.get("codebook_id")
-        if not cid:
-            raise InputError(f"tile {head.get('tile_id', '?')} records no codebook_id")
-        return self.source.codebook_bytes(str(cid))
+    def _check(self, attrs: dict[str, Any]) -> None:
+        check_tile_identity(attrs, self.weights)
+        tid, built = attrs.get("tile_id", "?"), str(attrs.get("global_backend") or "")
+        if self.global_backend and built and built != self.global_backend:
+            raise InputError(
+                f"tile {tid} was built with global descriptor {built}, the localizer uses {self.global_backend}"
+            )
+        if self.global_backend == "vlad":
+            cid = str(attrs.get("codebook_id") or "")
+            if not cid:
+                raise InputError(f"tile {tid} records no codebook_id")
+            self.codebook(cid, tid)
+
+    def codebook(self, codebook_id: str, tile_id: str = "?") -> VladCodebook:
+        """The VLAD codebook with this id, read from the source once and cached; InputError (one line, naming the
+        tile that needs it) when the source lacks it or its content does not hash to its id."""
+        book = self._codebooks.get(codebook_id)
+        if book is not None:
+            return book
+        try:
+            data = self.source.codebook_bytes(codebook_id)
+        except InputError as exc:
+            raise InputError(f"tile {tile_id} was built with codebook {codebook_id}: {exc}") from None
+        book = VladCodebook.from_bytes(data)
+        if book.id != codebook_id:
+            raise InputError(f"codebook {codebook_id} of tile {tile_id} holds another codebook (id {book.id})")
+        self._codebooks[codebook_id] = book
+        return book
+
+    def single_codebook(self) -> str | None:
+        """The one codebook id every tile of the database records, or None when they record several (reads every
+        tile's header once)."""
+        if self._codebook_ids is None:
+            self._codebook_ids = sorted({str(self.source.tile_header(t).get("codebook_id") or "") for t in self.keys})
+        return self._codebook_ids[0] if len(self._codebook_ids) == 1 else None
 
     def tile_ids_around(self, easting: float, northing: float, radius_m: float) -> list[str]:
         """Ids of stored tiles whose square intersects the disc (easting, northing, radius)."""
@@ -173,7 +214,7 @@ class TileStore:
         if tile_id not in self.keys:
             raise InputError(f"tile {tile_id} is not in the database")
         data = self.source.read_tile(tile_id)
-        check_tile_identity({**data.attrs, "tile_id": tile_id}, self.weights, self.codebook_id)
+        self._check({**data.attrs, "tile_id": tile_id})
         self.loads += 1
         self._tiles[tile_id] = data
         while len(self._tiles) > self.cache_size:
