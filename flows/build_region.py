@@ -8,6 +8,7 @@ is published as soon as it is done (one catalog version per tile), so a crash lo
 from __future__ import annotations
 
 import queue
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -92,6 +93,7 @@ def build_region(
 
     The build fails (BuildStalled, naming the unfinished tiles) when no tile finishes for `stall_timeout_s`.
     """
+    start = time.perf_counter()
     logger = get_run_logger()
     region = RegionSpec.from_dict(spec)
     cfg = SpotterConfig.from_dict(config)
@@ -99,7 +101,9 @@ def build_region(
     cat.clean_staging()
     mapdata = load_map(region, cfg)
     groups = region_viewpoints(region, cfg, cat.root / "cache" / "imagery")
+    codebook_start = time.perf_counter()
     codebook_id, codebooks = ensure_codebook(cat, region, cfg, groups)
+    codebook_s = time.perf_counter() - codebook_start
     cat.set_region(
         region.name,
         {
@@ -155,6 +159,7 @@ def build_region(
                 "failures": summary["failures"],
                 "seconds": summary["seconds"],
                 "cpu_seconds": summary["cpu_seconds"],
+                "stage_cpu_seconds": summary["stage_cpu_seconds"],
             }
         )
         progress.tiles_done += 1
@@ -173,6 +178,8 @@ def build_region(
         "viewpoint_failures": progress.viewpoint_failures,
         "filtered_share": filtered_share(counts),
         "landmark_error_m": summarise_histograms(histograms).to_dict() if histograms else None,
+        "codebook_s": codebook_s,  # the wait for the codebook (training it, or finding it current)
+        "flow_s": time.perf_counter() - start,
     }
 
 

@@ -21,6 +21,7 @@ from spotter.flows.build_region import build_region, task_runner
 from spotter.flows.progress import BuildProgress, progress_listener
 from spotter.flows.refresh import refresh_stale
 from spotter.flows.runtime import catalog_from_env, dask_cluster, prefect_api, refresh_lock, scratch_dir
+from spotter.flows.throughput import build_throughput
 from spotter.region import RegionSpec, load_map, make_region_provider
 
 
@@ -44,7 +45,12 @@ def run_build(
             on_start(api.ui_url, cluster.dashboard)
         with progress_listener(on_progress or (lambda p: None)):
             flow = build_region.with_options(task_runner=task_runner(cluster.address, workers))
-            return flow(spec.to_dict(), cat.location, cfg.to_dict())
+            return with_throughput(flow(spec.to_dict(), cat.location, cfg.to_dict()), cluster.workers)
+
+
+def with_throughput(summary: dict[str, Any], workers: int) -> dict[str, Any]:
+    """The build summary with its `throughput` (CPU-s per viewpoint, busy and orchestration shares) added."""
+    return summary | {"throughput": build_throughput(summary, workers).to_dict()}
 
 
 SPEC_KEYS = ("name", "region", "osm", "bbox", "imagery")
@@ -83,7 +89,7 @@ def build_on_dask(
     make_region_provider(region, cfg, cat.root / "cache" / "imagery")
     with dask_cluster(workers, dask_address, scratch_dir(cat.root)) as cluster:
         flow_ = build_region.with_options(task_runner=task_runner(cluster.address, workers))
-        return flow_(region.to_dict(), cat.location, cfg.to_dict())
+        return with_throughput(flow_(region.to_dict(), cat.location, cfg.to_dict()), cluster.workers)
 
 
 def run_refresh(

@@ -48,6 +48,7 @@ class TileBuildResult:
     failures: list[ViewpointFailure]
     counts: dict[str, int]
     timings: dict[str, float] = field(default_factory=dict)
+    cpu: dict[str, float] = field(default_factory=dict)
 
 
 def effective_config(cfg: SpotterConfig, has_map: bool) -> SpotterConfig:
@@ -109,15 +110,19 @@ def extract_view(
 
 
 class _Clock:
-    """Accumulates wall-clock seconds per stage."""
+    """Accumulates wall-clock and CPU seconds (this process, all threads) per stage."""
 
     def __init__(self) -> None:
         self.seconds: dict[str, float] = {}
+        self.cpu: dict[str, float] = {}
+        self._cpu_since = time.process_time()
 
     def add(self, stage: str, since: float) -> float:
-        """Add the time since `since` to `stage`; returns now, the start of the next stage."""
-        now = time.perf_counter()
+        """Add the time since `since` (and the CPU time since the last call) to `stage`; returns now."""
+        now, cpu = time.perf_counter(), time.process_time()
         self.seconds[stage] = self.seconds.get(stage, 0.0) + now - since
+        self.cpu[stage] = self.cpu.get(stage, 0.0) + cpu - self._cpu_since
+        self._cpu_since = cpu
         return now
 
 
@@ -231,7 +236,7 @@ def build_tile(
         "counts": dict(counts),
         "failures": [{"viewpoint": f.viewpoint_id, "reason": f.reason, "detail": f.detail} for f in failures],
     }
-    return TileBuildResult(tile, failures, counts, clock.seconds)
+    return TileBuildResult(tile, failures, counts, clock.seconds, clock.cpu)
 
 
 def _assemble(

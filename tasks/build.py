@@ -55,15 +55,16 @@ def build_one_tile(
     config: dict[str, Any],
     codebook_id: str,
 ) -> dict[str, Any]:
-    """Build one tile into staging/; returns its staging path, record, counts, failures and timings.
+    """Build one tile into staging/; returns its staging path, record, counts, failures, timings and CPU seconds
+    per stage (setup, the pipeline's fetch/mask/extract/lift/filter/global, write, truth).
 
     For a simulated region it also returns the histogram of its landmarks' distances to the true walls.
     """
+    start, cpu_start = time.perf_counter(), time.process_time()  # a fresh worker's first imports count too
     from spotter.pipeline import build_tile
     from spotter.tiles.store import write_tile
     from spotter.tiling import tile_graph
 
-    start, cpu_start = time.perf_counter(), time.process_time()
     cfg = SpotterConfig.from_dict(config)
     region = RegionSpec.from_dict(spec)
     cat = Catalog(catalog_dir)
@@ -79,9 +80,13 @@ def build_one_tile(
         "region": region.name,
     }
     vps = [Viewpoint(**v) for v in viewpoints]
+    stage_cpu = {"setup": time.process_time() - cpu_start}
     result = build_tile(tile_id, vps, provider, mapdata, cfg, codebook, graph, source)
     path = cat.staging_path(tile_id, uuid.uuid4().hex[:12])
+    cpu = time.process_time()
     sha = write_tile(result.tile, path)
+    stage_cpu |= result.cpu
+    stage_cpu["write"] = time.process_time() - cpu
     failures: dict[str, int] = {}
     for failure in result.failures:
         failures[failure.reason] = failures.get(failure.reason, 0) + 1
@@ -95,17 +100,21 @@ def build_one_tile(
         osm_sha256=mapdata.source.sha256,
         osm_date=mapdata.source.date,
     )
+    cpu = time.process_time()
     truth = _truth_walls(region.key())
+    hist = None if truth is None else error_histogram(tile_landmark_errors(result.tile, truth))
+    stage_cpu["truth"] = time.process_time() - cpu
     return {
         "tile_id": tile_id,
         "staging": str(path),
         "counts": result.counts,
-        "landmark_error_hist": None if truth is None else error_histogram(tile_landmark_errors(result.tile, truth)),
+        "landmark_error_hist": hist,
         "record": record.summary(),
         "viewpoints": len(vps),
         "failures": failures,
         "seconds": time.perf_counter() - start,
         "cpu_seconds": time.process_time() - cpu_start,
+        "stage_cpu_seconds": stage_cpu,
     }
 
 

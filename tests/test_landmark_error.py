@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from spotter.eval.landmarks import (
+    _rectangle_distance,
     error_histogram,
     filtered_share,
     summarise,
@@ -29,6 +30,17 @@ def test_a_taller_wall_behind_a_low_one_is_the_nearer_surface():
     walls = _walls([[[0, 0], [10, 0]], [[0, 5], [10, 5]]], [3.0, 20.0])
     assert surface_distance([[5, 1, 10]], walls)[0] == pytest.approx(4.0)
     assert surface_distance([[5, 1, 2]], walls)[0] == pytest.approx(1.0)
+
+
+def test_nearest_surface_equals_brute_force_over_every_wall():
+    rng = np.random.default_rng(3)
+    a = rng.uniform(0, 200, (300, 2))
+    seg = np.stack([a, a + rng.uniform(-15, 15, (300, 2))], axis=1)
+    walls = _walls(seg, rng.uniform(3, 30, 300))
+    pts = np.c_[rng.uniform(-20, 220, (500, 2)), rng.uniform(-5, 45, 500)]
+    every = _rectangle_distance(np.repeat(pts, 300, axis=0), walls, np.tile(np.arange(300), len(pts)))
+    brute = every.reshape(len(pts), 300).min(axis=1)
+    np.testing.assert_allclose(surface_distance(pts, walls), brute, atol=1e-9)
 
 
 def test_no_walls_or_no_points():

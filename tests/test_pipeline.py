@@ -233,6 +233,7 @@ def test_tile_from_sim_localizes_a_fresh_query_within_a_metre(scene, xfeat, tmp_
     assert res.counts["requested"] == 6 and res.counts["fetched"] == 5 and res.counts["failed"] == 1
     assert res.counts["extracted"] >= res.counts["lifted"] >= res.counts["facade"] >= res.counts["consistent"] > 200
     assert set(res.timings) >= {"fetch", "mask", "extract", "lift", "filter", "global"}
+    assert set(res.cpu) == set(res.timings) and res.cpu["fetch"] > 0 and res.cpu["extract"] > 0
     tile = res.tile
     assert tile.attrs["failures"] == [{"viewpoint": "gone_h000", "reason": "not_found", "detail": "no imagery here"}]
     assert tile.attrs["codebook_id"] == codebook.id and tile.attrs["depth_backend"] == "raycast"

@@ -16,13 +16,25 @@ import shapely
 from spotter.mapdata import Walls
 from spotter.tiles.schema import TileData
 
-# Walls whose ground segment passes this much farther than the nearest one are still candidates: a point
-# above a low wall can be nearer, in 3D, to a taller wall behind it.
-CANDIDATE_MARGIN_M = 30.0
+
+def _rectangle_distance(pts: np.ndarray, walls: Walls, wi: np.ndarray) -> np.ndarray:
+    """3D distance from each point [N,3] to the rectangle of wall wi[n] (its ground segment up to its height)."""
+    a, b = walls.p0[wi], walls.p1[wi]
+    ab = b - a
+    t = np.clip(((pts[:, :2] - a) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-12), 0.0, 1.0)
+    horizontal = np.linalg.norm(pts[:, :2] - (a + t[:, None] * ab), axis=1)
+    z = pts[:, 2]
+    vertical = np.maximum(z - walls.height[wi], 0.0) + np.maximum(-z, 0.0)
+    return np.hypot(horizontal, vertical)
 
 
 def surface_distance(xyz: np.ndarray, walls: Walls) -> np.ndarray:
-    """3D distance [N] from each point [N,3] (UTM metres, z above ground) to the nearest wall rectangle."""
+    """3D distance [N] from each point [N,3] (UTM metres, z above ground) to the nearest wall rectangle.
+
+    The distance to the wall nearest on the ground bounds the answer, and a wall farther than that on the ground
+    is farther in 3D too, so only the walls within that bound are candidates (a point above a low wall can be
+    nearer to a taller wall behind it).
+    """
     pts = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
     out = np.full(len(pts), np.inf)
     if len(walls) == 0 or len(pts) == 0:
@@ -30,15 +42,11 @@ def surface_distance(xyz: np.ndarray, walls: Walls) -> np.ndarray:
     lines = shapely.linestrings(np.stack([walls.p0, walls.p1], axis=1))
     tree = shapely.STRtree(lines)
     ground = shapely.points(pts[:, :2])
-    _, nearest = tree.query_nearest(ground, return_distance=True, all_matches=False)
-    pi, wi = tree.query(ground, predicate="dwithin", distance=np.asarray(nearest) + CANDIDATE_MARGIN_M)
-    a, b = walls.p0[wi], walls.p1[wi]
-    ab = b - a
-    t = np.clip(((pts[pi, :2] - a) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-12), 0.0, 1.0)
-    horizontal = np.linalg.norm(pts[pi, :2] - (a + t[:, None] * ab), axis=1)
-    z = pts[pi, 2]
-    vertical = np.maximum(z - walls.height[wi], 0.0) + np.maximum(-z, 0.0)
-    np.minimum.at(out, pi, np.hypot(horizontal, vertical))
+    pn, wn = tree.query_nearest(ground, all_matches=False)
+    bound = np.full(len(pts), np.inf)
+    bound[pn] = _rectangle_distance(pts[pn], walls, wn)
+    pi, wi = tree.query(ground, predicate="dwithin", distance=bound + 1e-6)
+    np.minimum.at(out, pi, _rectangle_distance(pts[pi], walls, wi))
     return out
 
 
