@@ -17,17 +17,33 @@ def _some(keys: list[str]) -> str:
     return ", ".join(keys[:SHOWN]) + more
 
 
+def describe_mismatch(missing: list[str], unexpected: list[str], shaped: list[tuple[str, tuple, tuple]]) -> str:
+    """One line naming the missing, unexpected and mis-shaped (key, checkpoint shape, expected shape) keys."""
+    parts = []
+    if missing:
+        parts.append(f"missing {_some(sorted(missing))}")
+    if unexpected:
+        parts.append(f"unexpected {_some(sorted(unexpected))}")
+    for k, got, want in sorted(shaped)[:SHOWN]:
+        parts.append(f"{k} is {tuple(got)}, expected {tuple(want)}")
+    return "; ".join(parts)
+
+
 def state_dict_mismatch(model: Any, state: Mapping[str, Any]) -> str:
     """How `state` fails to fit `model`'s state dict (missing, unexpected, mis-shaped keys); "" when it fits."""
     own = model.state_dict()
-    missing = sorted(k for k in own if k not in state)
-    unexpected = sorted(k for k in state if k not in own)
-    shaped = sorted(k for k in own if k in state and tuple(getattr(state[k], "shape", ())) != tuple(own[k].shape))
-    parts = []
-    if missing:
-        parts.append(f"missing {_some(missing)}")
-    if unexpected:
-        parts.append(f"unexpected {_some(unexpected)}")
-    for k in shaped[:SHOWN]:
-        parts.append(f"{k} is {tuple(getattr(state[k], 'shape', ()))}, expected {tuple(own[k].shape)}")
-    return "; ".join(parts)
+    missing = [k for k in own if k not in state]
+    unexpected = [k for k in state if k not in own]
+    shaped = [
+        (k, tuple(getattr(state[k], "shape", ())), tuple(own[k].shape))
+        for k in own
+        if k in state and tuple(getattr(state[k], "shape", ())) != tuple(own[k].shape)
+    ]
+    return describe_mismatch(missing, unexpected, shaped)
+
+
+def loading_mismatch(info: Mapping[str, Any]) -> str:
+    """How a transformers checkpoint failed to fit, from `from_pretrained(..., output_loading_info=True)`: transformers
+    re-initialises missing keys and only logs it, so a caller that needs the published weights must refuse it."""
+    shaped = [(k, tuple(got), tuple(want)) for k, got, want in info.get("mismatched_keys") or ()]
+    return describe_mismatch(list(info.get("missing_keys") or ()), list(info.get("unexpected_keys") or ()), shaped)

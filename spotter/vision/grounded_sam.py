@@ -2,7 +2,9 @@
 
 LangSAM is GroundingDINO (open-vocabulary detection from a prompt such as "building") followed by SAM (a mask per
 box). Both are transformers' model definitions, loaded from folders written by `save_pretrained` (model weights,
-config, processor) with `local_files_only=True`: nothing is downloaded. Needs the `models` extra (transformers).
+config, processor) with `local_files_only=True`: nothing is downloaded; weights that do not fit the folder's config
+(missing, unexpected or mis-shaped keys, which transformers would re-initialise) are refused in one line naming them.
+Needs the `models` extra (transformers).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import numpy as np
 
 from spotter.errors import InputError, NotBuiltError
 from spotter.imagery.base import Crop
+from spotter.vision.checkpoints import loading_mismatch
 from spotter.vision.features.runtime import cached_model
 
 
@@ -33,11 +36,17 @@ def _load(kind: str, folder: str) -> tuple[Any, Any]:
         found = tf.AutoConfig.from_pretrained(folder, local_files_only=True).model_type
         if found != model_cls.config_class.model_type:
             raise ValueError(f"its config.json holds a {found} model")
-        model = model_cls.from_pretrained(folder, local_files_only=True)
+        # mis-shaped weights are reported (not raised) so that they are named with the missing and unexpected ones
+        model, info = model_cls.from_pretrained(
+            folder, local_files_only=True, output_loading_info=True, ignore_mismatched_sizes=True
+        )
         processor = tf.AutoProcessor.from_pretrained(folder, local_files_only=True)
     except (OSError, ValueError) as exc:
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise InputError(f"mask 'langsam': {folder} is not a {model_cls.__name__} folder: {first}") from exc
+    misfit = loading_mismatch(info)
+    if misfit:
+        raise InputError(f"mask 'langsam': the weights in {folder} do not fit {model_cls.__name__}: {misfit}")
     return model.eval(), processor
 
 
