@@ -306,3 +306,36 @@ def test_bundles_and_device_syncs_carry_every_codebook(street, regions, signed, 
             loc, describer = localizer(TileStore(source, cache_size=4), replay)
             assert [r.status for r, _ in walk(loc, street, replay, x0, 2, 0)] == ["unconfirmed", "localized"]
             assert describer.described == {regions[tid][1].id: 2}
+
+
+class OneRegion:
+    """An in-memory TileSource of one tile and its codebook."""
+
+    def __init__(self, tile: TileData, book: VladCodebook) -> None:
+        self.tile, self.book = tile, book
+
+    def tile_ids(self):
+        return [self.tile.tile_id]
+
+    def tile_header(self, tid):
+        return dict(self.tile.attrs, tile_id=tid)
+
+    def read_tile(self, tid):
+        return self.tile
+
+    def codebook_bytes(self, cid):
+        return self.book.to_bytes()
+
+
+def test_a_single_codebook_database_gives_one_plain_query_vector(street, regions, catalog):
+    """What a caller that stores a frame's descriptor gets (the retrieval baselines): the vector of the database's
+    one codebook; with several, a one-line refusal."""
+    replay = Replay()
+    img, _ = query(street, replay, 0, 50.0)
+    feats = replay.extract(img, 1024)
+    tile, book = regions[WEST]
+    one = np.asarray(PerTileVlad(TileStore(OneRegion(tile, book))).describe(img, feats))
+    np.testing.assert_array_equal(one, book.describe(feats.descriptors))
+    with pytest.raises(InputError) as err:
+        np.asarray(PerTileVlad(TileStore.open(catalog.root)).describe(img, feats))
+    assert str(err.value) == "the database's tiles record several codebooks: a frame has one descriptor per codebook"
