@@ -8,13 +8,10 @@ from dataclasses import dataclass
 import pytest
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-# The suite runs on 2 cores that other work shares (and a build's own Dask workers, Prefect server and flow process
-# share them too). libgomp's default wait policy keeps each of torch's idle intra-op threads spinning after every
-# parallel region, burning the time slices the working thread needs: on busy cores (load 15, 2 cores) one XFeat
-# extraction at 320x240 took 1126 ms with it and 63 ms with passive waiting (59 ms on one thread). libgomp reads
-# this when torch is first imported, so it is set here, before any test module imports torch; the subprocesses
-# (CLI builds, Dask workers, the slim venv) inherit it.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# The suite runs on 2 cores that other work shares. Importing spotter first sets passive OpenMP waiting (see
+# spotter/__init__.py) before any test module imports torch: on busy cores one XFeat extraction at 320x240 took
+# 1126 ms with spinning idle threads and 63 ms without; the subprocesses (CLI builds, Dask workers) inherit it.
+import spotter  # noqa: E402, F401
 
 # pyproject's `timeout` (300 s) is for ordinary tests. A test marked slow (a real multi-process build, the
 # load test, end to end) gets this instead unless it sets its own @pytest.mark.timeout: the slowest took

@@ -9,7 +9,6 @@ callers that read its parameters (kornia's XFeat reads their dtype) or fall back
 from __future__ import annotations
 
 import importlib.util
-import os
 import warnings
 from pathlib import Path
 from typing import Any
@@ -18,7 +17,7 @@ import numpy as np
 import torch
 
 from spotter.errors import InputError, NotBuiltError
-from spotter.fileio import atomic_path, file_lock
+from spotter.fileio import atomic_path, file_lock, user_cache_dir
 from spotter.vision.features.runtime import torch_threads
 
 RUNTIMES = ("auto", "onnx", "torch")
@@ -40,12 +39,15 @@ def resolve_runtime(runtime: str) -> str:
     return runtime
 
 
+def build_runtime() -> str:
+    """The runtime a database build asks for: 'auto' (onnxruntime for the backends that have it) on one thread,
+    where it ran faster than eager PyTorch, 'torch' on more, where it did not (docs/bench/feature-runtime.json)."""
+    return "auto" if torch_threads() == 1 else "torch"
+
+
 def onnx_cache_dir() -> Path:
     """Where exported networks are kept: $SPOTTER_CACHE_DIR/onnx, else the user's cache folder."""
-    base = os.environ.get("SPOTTER_CACHE_DIR") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "spotter"
-    )
-    return Path(base) / "onnx"
+    return user_cache_dir() / "onnx"
 
 
 def _session(path: Path) -> Any:
@@ -56,6 +58,8 @@ def _session(path: Path) -> Any:
     opts.inter_op_num_threads = 1
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     opts.log_severity_level = 3  # warnings about unused initialisers are noise to a user
+    # idle pool threads sleep instead of spinning, for the reason OMP_WAIT_POLICY is passive (spotter/__init__.py)
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
 
 
