@@ -133,6 +133,11 @@ class LocalizerConfig:
     sigma_q_odo_m: float = 0.5
     procrustes_pairs: int = 5
     procrustes_min_span_m: float = 5.0
+    # not in the paper (which fits R_odo once from the first pairs, then freezes it; 0 here): refit R_odo on every
+    # new pair over the pairs of the last `odometry_window_m` of odometry path, dropping pairs that lie farther than
+    # `odometry_inlier_m` from the fit (a PnP lock on a look-alike facade), so the odometry's heading drift is followed
+    odometry_window_m: float = 50.0
+    odometry_inlier_m: float = 3.0
     sigma_r_scale: float = 3.0
     sigma_r_min_m: float = 2.0
     sigma_r_max_m: float = 50.0

@@ -113,8 +113,8 @@ def test_procrustes_recovers_known_rotation():
     assert np.linalg.det(procrustes_rotation(src, src * [1, -1])) == pytest.approx(1.0)
 
 
-def test_odometry_aligner_fits_after_five_pairs_over_five_metres_then_freezes():
-    al = OdometryAligner(CFG)
+def test_odometry_aligner_fits_after_five_pairs_over_five_metres_then_freezes_with_no_window():
+    al = OdometryAligner(dataclasses.replace(CFG, odometry_window_m=0.0))  # the paper's rule
     R_true = _rot(-60.0)
     world0 = np.array([1000.0, 2000.0])
     for k in range(6):
@@ -129,6 +129,49 @@ def test_odometry_aligner_fits_after_five_pairs_over_five_metres_then_freezes():
     al.step(0.0, 3.0)
     al.add_fix(world0 + _rot(10.0) @ al.odo_pos)
     assert np.array_equal(al.rotation, frozen)
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    return math.degrees(math.atan2(R[1, 0], R[0, 0]))
+
+
+def test_odometry_aligner_drops_a_look_alike_fix_from_its_window_fit():
+    al = OdometryAligner(CFG)  # a 50 m window, pairs farther than 3 m from the fit dropped
+    R_true, world0 = _rot(25.0), np.array([500.0, 100.0])
+    for k in range(12):
+        if k:
+            al.step(1.0, 0.5 * (k % 3 == 0))
+        fix = world0 + R_true @ al.odo_pos
+        al.add_fix(fix + ([20.0, -15.0] if k == 8 else 0.0))  # frame 8 locked onto a facade 25 m away
+    assert _angle_deg(al.rotation) == pytest.approx(25.0, abs=1e-9)
+
+
+def test_odometry_aligner_follows_heading_drift_over_its_window():
+    from spotter.sim.odometry import OdometryModel, simulate_odometry
+
+    t = np.arange(0.0, 180.0, 0.2)  # 3 min walking east at 1.4 m/s, then north
+    xy = np.where(t[:, None] < 90, np.stack([1.4 * t, 0 * t], 1), np.stack([126 + 0 * t, 1.4 * (t - 90)], 1))
+    model = OdometryModel(drift_rate_sigma_deg_min=0.0, drift_walk_deg_sqrt_s=0.0, scale_sigma=0.0)
+    rng = np.random.default_rng(3)
+    d_odo, truth = simulate_odometry(model, t, xy, rng)
+    drift = 4.0  # deg/min, added here so the test knows it exactly
+    angle = np.radians(drift * t / 60.0)
+    c, s = np.cos(angle), np.sin(angle)
+    d_odo = np.stack([c * d_odo[:, 0] - s * d_odo[:, 1], s * d_odo[:, 0] + c * d_odo[:, 1]], 1)
+    fits = {}
+    for window in (0.0, 50.0):
+        al = OdometryAligner(dataclasses.replace(CFG, odometry_window_m=window))
+        for k in range(1, len(t)):
+            al.step(*d_odo[k])
+            if k % 5 == 0:  # a PnP fix each second, 0.5 m noise
+                al.add_fix(xy[k] + rng.normal(0.0, 0.5, 2))
+        fits[window] = _angle_deg(al.rotation)
+    # R_odo maps odometry to UTM: it undoes the frame rotation plus the drift accumulated by then (12° at 3 min)
+    expected_end = -(truth.frame_rotation_deg + drift * 3.0)
+    frozen_err = abs((fits[0.0] - expected_end + 180) % 360 - 180)
+    window_err = abs((fits[50.0] - expected_end + 180) % 360 - 180)
+    assert frozen_err > 10.0  # fitted in the first seconds: misses the 11.7° drifted since
+    assert window_err < 2.0  # the last 50 m (36 s, 2.4° of drift) fitted: about half of it in the mean
 
 
 def test_odometry_aligner_waits_for_span():

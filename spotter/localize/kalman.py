@@ -1,12 +1,14 @@
 """The 2D position Kalman filter of the paper (state: easting, northing) and the odometry-to-UTM alignment.
 
-Predict: random walk, GPS-directed, or odometry rotated into UTM by a Procrustes fit (5 PnP–odometry
-pairs spanning 5 m, fitted once, then frozen). Update: a PnP position with σ_r = clip(3·RMSE/√N, 2, 50).
+Predict: random walk, GPS-directed, or odometry rotated into UTM by a Procrustes fit (at least 5 PnP–odometry
+pairs spanning 5 m; the paper fits it once, this project refits it robustly over a sliding window). Update: a PnP
+position with σ_r = clip(3·RMSE/√N, 2, 50).
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 
@@ -64,13 +66,20 @@ def procrustes_rotation(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 
 
 class OdometryAligner:
-    """Collects (integrated odometry, PnP position) pairs and fits R_odo once, then keeps it frozen."""
+    """Collects (integrated odometry, PnP position) pairs and fits the rotation R_odo from odometry to UTM.
+
+    With `odometry_window_m` 0 it fits once from the first `procrustes_pairs` pairs spanning `procrustes_min_span_m`
+    and freezes (the paper). Otherwise it refits on every new pair over the pairs of the last `odometry_window_m` of
+    odometry path: a least-squares fit, then again without the pairs farther than `odometry_inlier_m` from it, kept
+    only if enough inliers span enough path. The odometry's heading drifts (about 1.5°/min plus a random walk on the
+    simulator), so a frozen R_odo turns every later displacement by the drift since the fit.
+    """
 
     def __init__(self, cfg: LocalizerConfig) -> None:
         self.cfg = cfg
         self.odo_pos = np.zeros(2)
         self.odo_path_m = 0.0
-        self.pairs: list[tuple[np.ndarray, np.ndarray, float]] = []
+        self.pairs: deque[tuple[np.ndarray, np.ndarray, float]] = deque()
         self.rotation: np.ndarray | None = None
 
     def step(self, dx: float, dy: float) -> None:
@@ -79,15 +88,30 @@ class OdometryAligner:
         self.odo_path_m += math.hypot(dx, dy)
 
     def add_fix(self, position: np.ndarray) -> None:
-        """Pair an accepted PnP position with the odometry position of the same frame; fit when enough."""
-        if self.rotation is not None:
+        """Pair an accepted PnP position with the odometry position of the same frame; (re)fit when enough."""
+        window = self.cfg.odometry_window_m
+        if self.rotation is not None and window <= 0:
             return
         self.pairs.append((self.odo_pos.copy(), np.asarray(position, float).copy(), self.odo_path_m))
-        span = self.pairs[-1][2] - self.pairs[0][2]
-        if len(self.pairs) >= self.cfg.procrustes_pairs and span >= self.cfg.procrustes_min_span_m:
-            src = np.array([p[0] for p in self.pairs])
-            dst = np.array([p[1] for p in self.pairs])
-            self.rotation = procrustes_rotation(src, dst)
+        while window > 0 and self.odo_path_m - self.pairs[0][2] > window:
+            self.pairs.popleft()
+        src = np.array([p[0] for p in self.pairs])
+        dst = np.array([p[1] for p in self.pairs])
+        path = np.array([p[2] for p in self.pairs])
+        if not self._enough(path):
+            return
+        rotation = procrustes_rotation(src, dst)
+        if window > 0:
+            residual = np.linalg.norm((dst - dst.mean(axis=0)) - (src - src.mean(axis=0)) @ rotation.T, axis=1)
+            keep = residual <= self.cfg.odometry_inlier_m
+            if not self._enough(path[keep]):
+                return
+            rotation = procrustes_rotation(src[keep], dst[keep])
+        self.rotation = rotation
+
+    def _enough(self, path: np.ndarray) -> bool:
+        """At least `procrustes_pairs` pairs spanning `procrustes_min_span_m` of odometry path."""
+        return len(path) >= self.cfg.procrustes_pairs and float(path[-1] - path[0]) >= self.cfg.procrustes_min_span_m
 
     def to_world(self, dx: float, dy: float) -> np.ndarray | None:
         """R_odo·[dx, dy], or None before the alignment exists."""
