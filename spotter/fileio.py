@@ -20,6 +20,15 @@ from typing import Any, BinaryIO
 BLOCK = 1 << 20  # files are hashed in 1 MiB blocks, so no file is held in memory whole
 
 
+def user_cache_dir() -> Path:
+    """The folder for caches that outlive a process (exported networks, ground textures): $SPOTTER_CACHE_DIR,
+    else $XDG_CACHE_HOME/spotter or ~/.cache/spotter."""
+    base = os.environ.get("SPOTTER_CACHE_DIR") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "spotter"
+    )
+    return Path(base)
+
+
 def sha256_bytes(data: bytes) -> str:
     """Hex sha256 of `data`."""
     return hashlib.sha256(data).hexdigest()

@@ -28,6 +28,7 @@ from spotter.vision.globaldesc.base import GlobalDescriptor
 from spotter.vision.lift import Lifted, LiftView, WallIndex, get_lifter
 from spotter.vision.lift.neighbours import select_neighbours
 from spotter.vision.masks import FacadeMasker, get_masker
+from spotter.vision.matching import PairMatchCache
 from spotter.weights import weights_identity
 
 
@@ -62,10 +63,11 @@ def effective_config(cfg: SpotterConfig, has_map: bool) -> SpotterConfig:
 
 
 def default_extractor(cfg: SpotterConfig) -> LocalFeatureExtractor:
-    """The local-feature extractor the configuration names."""
+    """The local-feature extractor the configuration names, on the build's runtime (onnx on one thread)."""
     from spotter.vision.features import extractor_from_config
+    from spotter.vision.features.onnxnet import build_runtime
 
-    return extractor_from_config(cfg.features)
+    return extractor_from_config(cfg.features, runtime=build_runtime())
 
 
 def default_matcher(cfg: SpotterConfig) -> Matcher:
@@ -202,13 +204,14 @@ def build_tile(
     counts["facade"] = sum(int(k.sum()) for k in keeps)
     if lc.depth != "multiview":  # triangulated points are multi-view consistent by construction
         checked = [Lifted(lf.xyz, lf.conf, k) for lf, k in zip(lifted, keeps, strict=True)]
+        pairs = PairMatchCache(matcher)  # neighbours i -> j and j -> i: one match for a symmetric matcher
         for i, v in enumerate(views):
             if nbrs[i]:
                 res = multiview_consistency(
                     v,
                     checked[i],
                     [(views[j], checked[j]) for j in nbrs[i]],
-                    matcher,
+                    pairs,
                     lc.multiview_max_deviation_m,
                     lc.multiview_min_support,
                     walls,

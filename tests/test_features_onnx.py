@@ -12,7 +12,7 @@ from scipy.spatial import cKDTree
 from spotter.config import FeatureConfig
 from spotter.errors import InputError
 from spotter.vision.features import extractor_from_config
-from spotter.vision.features.onnxnet import onnx_available, resolve_runtime
+from spotter.vision.features.onnxnet import build_runtime, onnx_available, resolve_runtime
 
 pytest.importorskip("kornia")
 needs_onnx = pytest.mark.skipif(not onnx_available(), reason="onnxruntime and onnx are not installed")
@@ -68,3 +68,13 @@ def test_feature_runtime_names_are_checked():
 def test_auto_takes_onnx_exactly_when_it_is_installed():
     assert resolve_runtime("auto") == ("onnx" if onnx_available() else "torch")
     assert resolve_runtime("torch") == "torch"
+
+
+def test_a_build_runs_onnx_on_one_thread_and_torch_on_more(monkeypatch):
+    monkeypatch.setenv("SPOTTER_TORCH_THREADS", "1")
+    assert build_runtime() == "auto"
+    assert extractor_from_config(FeatureConfig(), runtime=build_runtime()).runtime == (
+        "onnx" if onnx_available() else "torch"
+    )
+    monkeypatch.setenv("SPOTTER_TORCH_THREADS", "2")
+    assert build_runtime() == "torch"

@@ -13,7 +13,7 @@ from spotter.config import FeatureConfig
 from spotter.errors import InputError, NotBuiltError
 from spotter.vision.features import get_extractor
 from spotter.vision.features.base import Features
-from spotter.vision.matching import MutualNearestNeighbour, get_matcher, matcher_from_config
+from spotter.vision.matching import MutualNearestNeighbour, PairMatchCache, get_matcher, matcher_from_config
 
 H, W = 240, 320
 # scale ~0.9, slight shear and perspective: a camera that moved a little
@@ -49,6 +49,37 @@ def test_mutual_nearest_neighbour_by_hand():
     strict = MutualNearestNeighbour(min_cosine=0.995).match(f0, f1, (W, H), (W, H))
     assert strict.idx0.tolist() == [1]
     np.testing.assert_allclose(strict.confidence, [1.0], atol=1e-5)
+
+
+class _Counted:
+    """A matcher that counts its calls (symmetric as MNN, or not as LightGlue)."""
+
+    name = "counted"
+
+    def __init__(self, symmetric: bool) -> None:
+        self.symmetric, self.calls, self.mnn = symmetric, 0, MutualNearestNeighbour(0.2)
+
+    def match(self, f0, f1, size0, size1):
+        self.calls += 1
+        return self.mnn.match(f0, f1, size0, size1)
+
+
+@pytest.mark.parametrize("symmetric, calls", [(True, 1), (False, 2)])
+def test_pair_cache_matches_a_pair_once_and_swaps_it_for_a_symmetric_matcher(symmetric, calls):
+    rng = np.random.default_rng(0)
+    d = rng.standard_normal((2, 300, 16)).astype(np.float32)
+    d[1, :200] = d[0, :200] + 0.3 * rng.standard_normal((200, 16))
+    a, b = (feats(x / np.linalg.norm(x, axis=1, keepdims=True)) for x in d)
+    inner = _Counted(symmetric)
+    cache = PairMatchCache(inner)
+    ab, ba = cache.match(a, b, (W, H), (W, H)), cache.match(b, a, (W, H), (W, H))
+    assert inner.calls == calls and cache.match(a, b, (W, H), (W, H)) is ab and inner.calls == calls
+    direct = MutualNearestNeighbour(0.2).match(b, a, (W, H), (W, H))
+    assert len(direct) > 150
+    got = sorted(zip(ba.idx0.tolist(), ba.idx1.tolist(), ba.confidence.tolist(), strict=True))
+    want = sorted(zip(direct.idx0.tolist(), direct.idx1.tolist(), direct.confidence.tolist(), strict=True))
+    assert [g[:2] for g in got] == [w[:2] for w in want]
+    np.testing.assert_allclose([g[2] for g in got], [w[2] for w in want], atol=1e-6)
 
 
 def test_mnn_empty_and_dimension_errors():

@@ -127,3 +127,23 @@ def test_ground_texture_is_made_once_per_map_and_seed_and_is_read_only(renderer)
     other = box_city()
     other.seed += 1
     assert Renderer(other).ground_levels[0] is not renderer.ground_levels[0]
+
+
+def test_ground_texture_is_kept_on_disk_and_mapped_by_the_next_process(tmp_path, monkeypatch):
+    import collections
+
+    import spotter.sim.render as render
+
+    monkeypatch.setenv("SPOTTER_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(render, "_ground", collections.OrderedDict())  # a fresh process: nothing in memory
+    cam = _camera(-3.0, -10.0, 2.5, 10.0, 5.0)
+    made = Renderer(box_city())
+    files = sorted(p.name for p in (tmp_path / "sim-ground").iterdir() if p.suffix != ".lock")
+    assert [f.rsplit(".", 1)[1] for f in files] == ["npy", "npy", "npy", "json"]  # three levels, extent and scale
+    monkeypatch.setattr(render, "_ground", collections.OrderedDict())
+    loaded = Renderer(box_city())
+    assert isinstance(loaded.ground_levels[0], np.memmap) and not loaded.ground_levels[0].flags.writeable
+    fresh, ext, ppm = render._make_levels(box_city().map, made.origin, 0)
+    assert loaded.ground_extent == pytest.approx(ext) and loaded.ground_ppm == ppm
+    assert all(np.array_equal(a, b) for a, b in zip(loaded.ground_levels, fresh, strict=True))
+    assert np.array_equal(loaded.render(cam).rgb, made.render(cam).rgb)

@@ -8,17 +8,19 @@ UTM coordinates are too large for float32 pixels maths.
 
 from __future__ import annotations
 
+import json
 import threading
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
 import shapely
 
 from spotter.camera import Camera
-from spotter.fileio import sha256_bytes
+from spotter.fileio import atomic_path, atomic_write_json, file_lock, sha256_bytes, user_cache_dir
 from spotter.mapdata import MapData
 from spotter.sim.appearance import NEUTRAL, Appearance
 from spotter.sim.city import SimCity
@@ -42,16 +44,48 @@ def _roads_key(mapdata: MapData, origin: np.ndarray, seed: int) -> str:
     return sha256_bytes(b"|".join(parts))
 
 
+def ground_cache_dir() -> Path:
+    """Where ground textures are kept between processes: $SPOTTER_CACHE_DIR/sim-ground, else the user's cache."""
+    return user_cache_dir() / "sim-ground"
+
+
+def _make_levels(mapdata: MapData, origin: np.ndarray, seed: int) -> GroundLevels:
+    tex, ext, ppm = ground_texture(mapdata, origin, seed)
+    return [tex, cv2.pyrDown(tex), cv2.pyrDown(cv2.pyrDown(tex))], ext, ppm
+
+
+def _cached_levels(mapdata: MapData, origin: np.ndarray, seed: int, key: str) -> GroundLevels:
+    """The levels from the disk cache (memory-mapped, read-only), made and stored first if missing.
+
+    Every build worker and every build of a city renders the same ground: one process makes it, the others map
+    the files (shared pages, no seconds of CPU each). The JSON holding extent and scale is written last, so its
+    presence means the levels are complete.
+    """
+    folder = ground_cache_dir()
+    folder.mkdir(parents=True, exist_ok=True)
+    meta = folder / f"{key}.json"
+    with file_lock(folder / f"{key}.lock"):  # two workers starting together make it once
+        if not meta.is_file():
+            levels, ext, ppm = _make_levels(mapdata, origin, seed)
+            for i, level in enumerate(levels):
+                with atomic_path(folder / f"{key}-{i}.npy") as tmp, open(tmp, "wb") as fh:
+                    np.save(fh, level)
+            atomic_write_json(meta, {"extent": list(ext), "ppm": ppm, "levels": len(levels)})
+    info = json.loads(meta.read_text())
+    levels = [np.load(folder / f"{key}-{i}.npy", mmap_mode="r") for i in range(info["levels"])]
+    return levels, tuple(info["extent"]), float(info["ppm"])
+
+
 def ground_levels(mapdata: MapData, origin: np.ndarray, seed: int) -> GroundLevels:
     """The ground texture (full, 1/2 and 1/4 scale, read-only), its extent and pixels per metre, made once per
-    process and map: it takes seconds of CPU, and every tile a build worker renders needs the same one."""
+    map and kept per process and on disk (`ground_cache_dir`): it takes seconds of CPU, and every tile a build
+    worker renders needs the same one."""
     key = _roads_key(mapdata, origin, seed)
     with _ground_lock:
         if key in _ground:
             _ground.move_to_end(key)
             return _ground[key]
-    tex, ext, ppm = ground_texture(mapdata, origin, seed)
-    levels = [tex, cv2.pyrDown(tex), cv2.pyrDown(cv2.pyrDown(tex))]
+    levels, ext, ppm = _cached_levels(mapdata, origin, seed, key)
     for level in levels:
         level.flags.writeable = False
     with _ground_lock:
@@ -362,10 +396,11 @@ class Renderer:
         m &= patch[:, :, 3] > 127
         if not m.any():
             return
-        buf[m] = inv[m]
-        tgt.rgb[by0:by1, bx0:bx1][m] = patch[:, :, :3][m]
-        tgt.instance[by0:by1, bx0:bx1][m] = instance
-        tgt.surface[by0:by1, bx0:bx1][m] = surface
+        # masked copies in place: a few times faster than boolean fancy indexing, which gathers indices first
+        np.copyto(buf, inv, where=m, casting="same_kind")
+        np.copyto(tgt.rgb[by0:by1, bx0:bx1], patch[:, :, :3], where=m[:, :, None])
+        np.copyto(tgt.instance[by0:by1, bx0:bx1], np.int32(instance), where=m)
+        np.copyto(tgt.surface[by0:by1, bx0:bx1], np.int32(surface), where=m)
 
     def _shade(
         self, tgt: _Target, depth: np.ndarray, normals: np.ndarray, shadow_h: np.ndarray, app: Appearance

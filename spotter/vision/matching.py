@@ -38,6 +38,7 @@ class MutualNearestNeighbour:
     """
 
     name = "mnn"
+    symmetric = True  # matching f1 to f0 gives the same pairs as f0 to f1, swapped
 
     def __init__(self, min_cosine: float = MNN_MIN_COSINE) -> None:
         if not -1.0 <= float(min_cosine) < 1.0:
@@ -59,6 +60,32 @@ class MutualNearestNeighbour:
         keep = (nn10[nn01] == idx0) & (best > self.min_cosine)
         conf = np.clip((best[keep] - self.min_cosine) / (1.0 - self.min_cosine), 0.0, 1.0)
         return Matches(idx0[keep].astype(np.int64), nn01[keep].astype(np.int64), conf.astype(np.float32))
+
+
+class PairMatchCache:
+    """A matcher that matches each pair of feature sets once: for a symmetric matcher the reverse pair is the
+    stored result swapped (the multi-view filter asks view i for neighbour j and later j for i). Holds the feature
+    sets' ids, so it lives no longer than the features it has seen (one tile)."""
+
+    def __init__(self, matcher: Matcher) -> None:
+        self.matcher = matcher
+        self.name = matcher.name
+        self._symmetric = bool(getattr(matcher, "symmetric", False))
+        self._seen: dict[tuple[int, int], tuple[Features, Features, Matches]] = {}
+
+    def match(self, f0: Features, f1: Features, size0: tuple[int, int], size1: tuple[int, int]) -> Matches:
+        """The matches of f0 to f1, from the store when this pair (or, for a symmetric matcher, its reverse) was
+        matched before."""
+        hit = self._seen.get((id(f0), id(f1)))
+        if hit is not None:
+            return hit[2]
+        rev = self._seen.get((id(f1), id(f0))) if self._symmetric else None
+        if rev is not None:
+            m = rev[2]
+            return Matches(m.idx1, m.idx0, m.confidence)
+        m = self.matcher.match(f0, f1, size0, size1)
+        self._seen[(id(f0), id(f1))] = (f0, f1, m)  # the features kept alive: their ids stay theirs
+        return m
 
 
 def _xfeat_weights(weights_path: str | Path | None, search_path: Sequence[str] | None) -> dict[str, Any]:
