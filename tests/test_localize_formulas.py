@@ -240,6 +240,7 @@ def test_sqpnp_recovers_pose_in_utm():
     assert angle_diff_deg(res.heading_deg, 30.0) < 1.0
     assert 150 <= res.inliers <= 170
     assert res.rmse_px < 1.0
+    assert res.tilt_deg == pytest.approx(2.0, abs=0.5)  # pitched 2°, no roll: the image-down axis is 2° off gravity
 
 
 def test_fused_prior_is_the_product_of_gaussians():

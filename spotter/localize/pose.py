@@ -14,7 +14,11 @@ from spotter.config import LocalizerConfig
 
 @dataclass(frozen=True)
 class PnpResult:
-    """3-DoF pose (UTM metres, degrees clockwise from north), camera height, and the fit quality."""
+    """3-DoF pose (UTM metres, degrees clockwise from north), camera height, tilt, and the fit quality.
+
+    `tilt_deg` is the angle between the camera's image-down axis and gravity (roll and pitch together), the part of
+    the 6-DoF pose the 3-DoF output drops (benchmarks/bench_pnp_plausibility.py measures it on right and wrong poses).
+    """
 
     easting: float
     northing: float
@@ -23,6 +27,7 @@ class PnpResult:
     inliers: int
     rmse_px: float
     correspondences: int
+    tilt_deg: float = 0.0
 
 
 def unique_correspondences(query_idx: np.ndarray, xyz: np.ndarray, conf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -60,11 +65,13 @@ def solve_pnp(cfg: LocalizerConfig, intrinsics: Intrinsics, pixels: np.ndarray, 
     R, _ = cv2.Rodrigues(rvec)
     C = -R.T @ tvec.ravel()
     depth = (obj[inl] - C) @ R[2]
-    if np.mean(depth > 0) < 0.9 or abs(C[2]) > cfg.max_camera_height_m:
+    too_high = cfg.max_camera_height_m > 0 and abs(C[2]) > cfg.max_camera_height_m
+    if np.mean(depth > 0) < 0.9 or too_high:
         return None
     proj, _ = cv2.projectPoints(obj[inl], rvec, tvec, intrinsics.K, None)
     rmse = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img[inl]) ** 2, axis=1))))
     e, nn = C[0] + centre[0], C[1] + centre[1]
     if not (math.isfinite(e) and math.isfinite(nn)):
         return None
-    return PnpResult(float(e), float(nn), float(C[2]), heading_from_rotation(R), len(inl), rmse, n)
+    tilt = math.degrees(math.acos(float(np.clip(-R[1, 2], -1.0, 1.0))))  # image-down axis R.T @ [0,1,0] vs -z
+    return PnpResult(float(e), float(nn), float(C[2]), heading_from_rotation(R), len(inl), rmse, n, tilt)
