@@ -25,6 +25,7 @@ from spotter.geo import Projector, TileKey, tile_id
 from spotter.localize import retrieval
 from spotter.localize.codebooks import PerTileVlad
 from spotter.localize.engine import FrameInput, Localizer
+from spotter.localize.globalindex import GlobalIndex
 from spotter.localize.tilestore import TileStore, ViewIndex
 from spotter.tiles.bundle import BundleSource, BundleTrust
 from spotter.tiles.devicestore import DeviceStoreSource
@@ -262,6 +263,26 @@ def test_gps_free_kidnapped_start_ranks_every_region(street, regions, catalog):
     r, C = out[-1]
     assert math.hypot(r.easting - C[0], r.northing - C[1]) < 0.5
     assert describer.described == {regions[WEST][1].id: 2, regions[EAST][1].id: 2}  # global retrieval: all tiles
+
+
+def test_the_cold_start_index_reads_each_tile_once_and_ranks_as_a_scan_of_every_tile(street, regions, catalog):
+    store = TileStore.open(catalog.root, cache_size=1)
+    store.require({}, "vlad")
+    describer = PerTileVlad(store)
+    replay = Replay()
+    first = GlobalIndex.from_tiles(store.scan())
+    assert store.loads == 2 and store.cached_ids == []  # both tiles read once, neither pushed into the cache
+    whole = ViewIndex.stack([store.source.read_tile(t) for t in sorted(store.keys)])
+    for x in (40.0, 400.0):
+        q, _ = query(street, replay, 0, x)
+        g = describer.describe(q, replay.extract(q, 0))
+        rows, sims = retrieval.top_k(whole, np.ones(len(whole), bool), g, 7)
+        scan = [
+            (float(s), whole.tiles[whole.tile[r]].tile_id, int(whole.local[r])) for r, s in zip(rows, sims, strict=True)
+        ]
+        got = first.top_k(g, 7)
+        assert [b[1:] for b in got] == [b[1:] for b in scan]  # the same viewpoints in the same order
+        assert [b[0] for b in got] == pytest.approx([b[0] for b in scan], abs=1e-6)
 
 
 def test_a_tile_whose_codebook_is_missing_is_refused_in_one_line(regions, catalog, tmp_path):

@@ -27,6 +27,7 @@ from spotter.camera import Intrinsics
 from spotter.config import LocalizerConfig
 from spotter.errors import InputError
 from spotter.localize import retrieval, verify
+from spotter.localize.globalindex import GlobalIndex
 from spotter.localize.kalman import KalmanFilter2D, OdometryAligner, fallback_process_sigma, measurement_sigma
 from spotter.localize.pose import PnpResult, solve_pnp, unique_correspondences
 from spotter.localize.priors import (
@@ -130,6 +131,7 @@ class Localizer:
         self.motion_est = GpsHeading(cfg)
         self.track_est = GpsHeading(cfg)  # the same estimator over accepted PnP positions
         self.aligner = OdometryAligner(cfg)
+        self._global: GlobalIndex | None = None  # the cold start's database-wide index, built on first use
         self.gps_check = GpsConsistency(cfg)
         self.kf: KalmanFilter2D | None = None
         self.t_prev: float | None = None
@@ -434,17 +436,10 @@ class Localizer:
         return np.isin(vp_edge, reached)
 
     def _cold_start_candidates(self, gdesc: np.ndarray) -> tuple[ViewIndex, np.ndarray, np.ndarray]:
-        """Coarse global retrieval over every tile of the database (streamed through the bounded cache)."""
-        k = self.cfg.cold_start_top_k
-        best: list[tuple[float, str, int]] = []
-        books: list[str] = []  # the codebook of each entry of `best`: merged across codebooks by rank
-        for tid in sorted(self.store.keys):
-            tile = self.store.tile(tid)
-            sim = retrieval.tile_similarities(tile, gdesc)
-            for v in np.argsort(-sim)[:k]:
-                best.append((float(sim[v]), tid, int(v)))
-                books.append(str(tile.attrs.get("codebook_id") or ""))
-        best = [best[i] for i in retrieval.rank_order(np.array([b[0] for b in best]), np.array(books))[:k]]
+        """Coarse global retrieval over every viewpoint of the database (its global index, built once)."""
+        if self._global is None:
+            self._global = GlobalIndex.from_tiles(self.store.scan())
+        best = self._global.top_k(gdesc, self.cfg.cold_start_top_k)
         tiles = sorted({b[1] for b in best})[: self.store.cache_size]
         index = self.store.index(tiles)
         pos = {(index.tiles[index.tile[r]].tile_id, int(index.local[r])): r for r in range(len(index))}

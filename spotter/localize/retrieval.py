@@ -11,13 +11,17 @@ codebook the order is the plain cosine order.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from spotter.errors import InputError
 from spotter.localize.codebooks import QueryGlobal
 from spotter.localize.priors import angle_diff_deg
 from spotter.localize.tilestore import ViewIndex
-from spotter.tiles.schema import TileData
+
+if TYPE_CHECKING:
+    from spotter.localize.globalindex import GlobalIndex
 
 
 def spatial_mask(index: ViewIndex, centre: np.ndarray, radius_m: float) -> np.ndarray:
@@ -33,7 +37,7 @@ def heading_mask(index: ViewIndex, heading_deg: float | None, max_dev_deg: float
     return angle_diff_deg(index.heading, heading_deg) <= max_dev_deg
 
 
-def similarities(index: ViewIndex, rows: np.ndarray, query: QueryGlobal | np.ndarray) -> np.ndarray:
+def similarities(index: ViewIndex | GlobalIndex, rows: np.ndarray, query: QueryGlobal | np.ndarray) -> np.ndarray:
     """Cosine of each row's descriptor with the query described by that row's codebook (descriptors are
     L2-normalised); a plain vector `query` serves a single-codebook index only."""
     if not isinstance(query, QueryGlobal):
@@ -47,12 +51,6 @@ def similarities(index: ViewIndex, rows: np.ndarray, query: QueryGlobal | np.nda
         q = query.vector(index.codebook_ids[g])
         sim[sel] = index.global_desc[rows[sel], : len(q)] @ q
     return sim
-
-
-def tile_similarities(tile: TileData, query: QueryGlobal | np.ndarray) -> np.ndarray:
-    """Cosine of each of the tile's viewpoints with the query described by the tile's own codebook."""
-    q = query.vector(str(tile.attrs.get("codebook_id") or "")) if isinstance(query, QueryGlobal) else query
-    return tile.global_desc.astype(np.float32) @ np.asarray(q, np.float32)
 
 
 def rank_order(sim: np.ndarray, groups: np.ndarray) -> np.ndarray:

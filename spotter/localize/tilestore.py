@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -223,6 +224,18 @@ class TileStore:
             if self._index is not None and old in self._index[0]:
                 self._index = None
         return data
+
+    def scan(self) -> Iterator[TileData]:
+        """Every tile once, in id order (building a database-wide index): cached tiles as they are, the others read
+        and checked without entering the bounded cache."""
+        for tid in sorted(self.keys):
+            if tid in self._tiles:
+                yield self._tiles[tid]
+                continue
+            data = self.source.read_tile(tid)
+            self._check({**data.attrs, "tile_id": tid})
+            self.loads += 1
+            yield data
 
     @property
     def cached_ids(self) -> list[str]:
