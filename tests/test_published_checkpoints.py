@@ -8,7 +8,9 @@ SuperPoint: MagicLeap's SuperPointPretrainedNetwork `superpoint_v1.pth`. NetVLAD
 with global blocks 2, 5, 8, 11, two-layer two-way mask decoder). GroundingDINO: transformers'
 `IDEA-Research/grounding-dino-tiny` (Swin-T backbone, BERT-base text encoder, 6+6 deformable layers, 900 queries),
 in the published checkpoint's key names (Swin's `attention.self.query`..., which transformers renames as it loads).
-The shapes are built on torch's meta device: nothing is allocated.
+Depth Anything: transformers' `depth-anything/Depth-Anything-V2-Metric-Outdoor-Small-hf` (DINOv2 ViT-S/14 at 518 px
+read at blocks 3, 6, 9, 12, DPT neck of 48/96/192/384 channels fused at 64, metric head up to 80 m), with DINOv2's
+`attention.attention.query` naming. The shapes are built on torch's meta device: nothing is allocated.
 """
 
 from __future__ import annotations
@@ -141,6 +143,30 @@ GROUNDING_DINO_TINY = {
 }
 
 
+# depth-anything/Depth-Anything-V2-Metric-Outdoor-Small-hf config.json: a DINOv2-small backbone (facebook/dinov2-small)
+DINOV2_SMALL = {
+    "hidden_size": 384,
+    "num_hidden_layers": 12,
+    "num_attention_heads": 6,
+    "mlp_ratio": 4,
+    "image_size": 518,
+    "patch_size": 14,
+    "out_indices": [3, 6, 9, 12],
+    "apply_layernorm": True,
+    "reshape_hidden_states": False,
+}
+DEPTH_ANYTHING_V2_METRIC_OUTDOOR_SMALL = {
+    "reassemble_hidden_size": 384,
+    "patch_size": 14,
+    "reassemble_factors": [4, 2, 1, 0.5],
+    "neck_hidden_sizes": [48, 96, 192, 384],
+    "fusion_hidden_size": 64,
+    "head_hidden_size": 32,
+    "depth_estimation_type": "metric",
+    "max_depth": 80,
+}
+
+
 def sam_vit_b_shapes() -> dict[str, tuple[int, ...]]:
     """Patch embedding, a windowed and two global encoder blocks, the neck, prompt encoder and mask decoder heads."""
     v, p, m = (SAM_VIT_B[k] for k in ("vision_config", "prompt_encoder_config", "mask_decoder_config"))
@@ -257,6 +283,44 @@ def grounding_dino_tiny_shapes() -> dict[str, tuple[int, ...]]:
         "bbox_embed.0.layers.0.weight": (d, d),
         "bbox_embed.0.layers.2.weight": (4, d),
     }
+    return shapes
+
+
+def depth_anything_v2_small_shapes() -> dict[str, tuple[int, ...]]:
+    """DINOv2 patch and position embeddings, the first and last blocks, the neck's reassemble, projection and fusion
+    layers, and the depth head."""
+    v, c = DINOV2_SMALL, DEPTH_ANYTHING_V2_METRIC_OUTDOOR_SMALL
+    d, p = v["hidden_size"], v["patch_size"]
+    grid, fc = v["image_size"] // p, v["mlp_ratio"] * d
+    e = "backbone.embeddings."
+    shapes = {
+        e + "cls_token": (1, 1, d),
+        e + "mask_token": (1, d),
+        e + "position_embeddings": (1, grid * grid + 1, d),
+        e + "patch_embeddings.projection.weight": (d, 3, p, p),
+        e + "patch_embeddings.projection.bias": (d,),
+        "backbone.layernorm.weight": (d,),
+    }
+    for i in (0, v["num_hidden_layers"] - 1):
+        b = f"backbone.encoder.layer.{i}."
+        shapes |= {f"{b}attention.attention.{x}.weight": (d, d) for x in ("query", "key", "value")}
+        shapes |= {b + "attention.output.dense.weight": (d, d), b + "norm1.weight": (d,), b + "norm2.weight": (d,)}
+        shapes |= {b + "layer_scale1.lambda1": (d,), b + "layer_scale2.lambda1": (d,)}
+        shapes |= {b + "mlp.fc1.weight": (fc, d), b + "mlp.fc2.weight": (d, fc)}
+    f, r = c["fusion_hidden_size"], "neck.reassemble_stage.layers."
+    for i, (ch, factor) in enumerate(zip(c["neck_hidden_sizes"], c["reassemble_factors"], strict=True)):
+        shapes[f"{r}{i}.projection.weight"] = (ch, c["reassemble_hidden_size"], 1, 1)
+        if factor > 1:  # a transposed convolution up by the factor; 1 keeps the size, 0.5 a strided 3x3 convolution
+            shapes[f"{r}{i}.resize.weight"] = (ch, ch, int(factor), int(factor))
+        elif factor < 1:
+            shapes[f"{r}{i}.resize.weight"] = (ch, ch, 3, 3)
+        shapes[f"neck.convs.{i}.weight"] = (f, ch, 3, 3)
+        b = f"neck.fusion_stage.layers.{i}."
+        shapes[b + "projection.weight"] = (f, f, 1, 1)
+        shapes |= {f"{b}residual_layer{j}.convolution{k}.weight": (f, f, 3, 3) for j in (1, 2) for k in (1, 2)}
+    h = c["head_hidden_size"]
+    shapes |= {"head.conv1.weight": (f // 2, f, 3, 3), "head.conv2.weight": (h, f // 2, 3, 3)}
+    shapes |= {"head.conv3.weight": (1, h, 1, 1), "head.conv3.bias": (1,)}
     return shapes
 
 
@@ -408,4 +472,55 @@ def test_langsam_weights_that_do_not_fit_name_their_keys(tmp_path, kind, drop, r
     assert str(err.value) == (
         f"mask 'langsam': the weights in {folder} do not fit {name}: missing {drop}; unexpected extra.weight; "
         f"{reshape} is {(*want, 2)}, expected {want}"
+    )
+
+
+def test_depth_anything_v2_metric_outdoor_small_layout():
+    import transformers as tf
+
+    config = tf.DepthAnythingConfig(
+        backbone_config=tf.Dinov2Config(**DINOV2_SMALL), **DEPTH_ANYTHING_V2_METRIC_OUTDOOR_SMALL
+    )
+    with torch.device("meta"):
+        own = _published_layout(tf.DepthAnythingForDepthEstimation(config))
+    pinned = depth_anything_v2_small_shapes()
+    assert {k: own.get(k) for k in pinned} == pinned
+    assert sum(k.endswith(".attention.attention.query.weight") for k in own) == 12
+    assert "neck.reassemble_stage.layers.2.resize.weight" not in own  # factor 1: no resize layer
+
+
+def test_a_depth_folder_in_the_published_naming_loads_every_weight(tmp_path):
+    from safetensors.torch import load_file
+    from transformers.core_model_loading import revert_weight_conversion
+
+    from spotter.vision.lift.depth_model import _load
+    from tests.checkpoints import depth_anything_folder
+
+    folder = depth_anything_folder(tmp_path / "depth")
+    written = load_file(folder / "model.safetensors")
+    assert any(k.endswith("layer.0.attention.attention.query.weight") for k in written)  # DINOv2's published naming
+    model, _ = _load(str(folder))
+    loaded = revert_weight_conversion(model, model.state_dict())
+    assert set(written) <= set(loaded)
+    assert all(torch.equal(loaded[k], v) for k, v in written.items())
+
+
+def test_depth_weights_that_do_not_fit_name_their_keys(tmp_path):
+    """transformers would re-initialise the missing and mis-shaped weights and carry on; the depth loader refuses."""
+    from safetensors.torch import load_file, save_file
+
+    from spotter.vision.lift.depth_model import TransformersDepth
+    from tests.checkpoints import depth_anything_folder
+
+    folder = depth_anything_folder(tmp_path / "depth")
+    state = load_file(folder / "model.safetensors")
+    del state["head.conv3.weight"]
+    state["neck.convs.0.weight"] = torch.zeros(16, 16, 5, 5)
+    state["extra.weight"] = torch.zeros(1)
+    save_file(state, folder / "model.safetensors", metadata={"format": "pt"})
+    with pytest.raises(InputError) as err:
+        TransformersDepth(folder)
+    assert str(err.value) == (
+        f"lift.depth_model: the weights in {folder} do not fit DepthAnythingForDepthEstimation: missing "
+        "head.conv3.weight; unexpected extra.weight; neck.convs.0.weight is (16, 16, 5, 5), expected (16, 16, 3, 3)"
     )

@@ -42,8 +42,14 @@ def state_dict_mismatch(model: Any, state: Mapping[str, Any]) -> str:
     return describe_mismatch(missing, unexpected, shaped)
 
 
-def loading_mismatch(info: Mapping[str, Any]) -> str:
-    """How a transformers checkpoint failed to fit, from `from_pretrained(..., output_loading_info=True)`: transformers
-    re-initialises missing keys and only logs it, so a caller that needs the published weights must refuse it."""
+def load_pretrained(model_cls: Any, folder: str) -> tuple[Any, str]:
+    """`model_cls.from_pretrained(folder)` offline, with how its weights fail to fit the model its config names ("" when
+    they fit): transformers re-initialises missing and mis-shaped keys and only logs it, so a caller that needs the
+    published weights refuses a model that comes with a mismatch."""
+    # mis-shaped weights are reported (not raised) so that they are named with the missing and unexpected ones
+    model, info = model_cls.from_pretrained(
+        folder, local_files_only=True, output_loading_info=True, ignore_mismatched_sizes=True
+    )
     shaped = [(k, tuple(got), tuple(want)) for k, got, want in info.get("mismatched_keys") or ()]
-    return describe_mismatch(list(info.get("missing_keys") or ()), list(info.get("unexpected_keys") or ()), shaped)
+    misfit = describe_mismatch(list(info.get("missing_keys") or ()), list(info.get("unexpected_keys") or ()), shaped)
+    return model, misfit

@@ -16,7 +16,7 @@ import numpy as np
 
 from spotter.errors import InputError, NotBuiltError
 from spotter.imagery.base import Crop
-from spotter.vision.checkpoints import loading_mismatch
+from spotter.vision.checkpoints import load_pretrained
 from spotter.vision.features.runtime import cached_model
 
 
@@ -36,15 +36,11 @@ def _load(kind: str, folder: str) -> tuple[Any, Any]:
         found = tf.AutoConfig.from_pretrained(folder, local_files_only=True).model_type
         if found != model_cls.config_class.model_type:
             raise ValueError(f"its config.json holds a {found} model")
-        # mis-shaped weights are reported (not raised) so that they are named with the missing and unexpected ones
-        model, info = model_cls.from_pretrained(
-            folder, local_files_only=True, output_loading_info=True, ignore_mismatched_sizes=True
-        )
+        model, misfit = load_pretrained(model_cls, folder)
         processor = tf.AutoProcessor.from_pretrained(folder, local_files_only=True)
     except (OSError, ValueError) as exc:
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise InputError(f"mask 'langsam': {folder} is not a {model_cls.__name__} folder: {first}") from exc
-    misfit = loading_mismatch(info)
     if misfit:
         raise InputError(f"mask 'langsam': the weights in {folder} do not fit {model_cls.__name__}: {misfit}")
     return model.eval(), processor

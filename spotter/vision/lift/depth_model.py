@@ -2,7 +2,9 @@
 
 The stand-in for the paper's MapAnything: `model(rgb) -> HxW metres`, loaded with `local_files_only=True` from a
 folder written by `save_pretrained` (weights, config, image processor). Relative-depth models are refused, since
-lifting needs metres. Needs the `models` extra (transformers).
+lifting needs metres, and so are weights that do not fit the model the folder's config names (missing, unexpected or
+mis-shaped keys, which transformers would re-initialise), in one line naming them. Needs the `models` extra
+(transformers).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from spotter.errors import InputError, NotBuiltError
+from spotter.vision.checkpoints import load_pretrained
 from spotter.vision.features.runtime import cached_model
 
 
@@ -22,11 +25,13 @@ def _load(folder: str) -> tuple[Any, Any]:
     except ImportError as exc:
         raise NotBuiltError('lift.depth_model needs transformers: pip install -e ".[models]"') from exc
     try:
-        model = tf.AutoModelForDepthEstimation.from_pretrained(folder, local_files_only=True)
+        model, misfit = load_pretrained(tf.AutoModelForDepthEstimation, folder)
         processor = tf.AutoImageProcessor.from_pretrained(folder, local_files_only=True)
     except (OSError, ValueError) as exc:
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise InputError(f"lift.depth_model {folder} is not a depth-estimation model folder: {first}") from exc
+    if misfit:
+        raise InputError(f"lift.depth_model: the weights in {folder} do not fit {type(model).__name__}: {misfit}")
     kind = getattr(model.config, "depth_estimation_type", "metric")
     if kind != "metric":
         raise InputError(f"lift.depth_model {folder} predicts {kind} depth; lifting needs a metric depth model")
