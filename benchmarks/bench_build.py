@@ -2,7 +2,9 @@
 
 Not a test. Each run builds the same small simulator region into a fresh catalog (the codebook is trained
 once beforehand and reused, so only the per-tile work is timed), prints a JSON line per worker count and the
-speed-up, and writes them with the machine and the load average to --out (docs/bench/build.json).
+speed-up, and writes them with the machine and the load average to --out (docs/bench/build.json). Each run
+also keeps the build summary's `throughput` block: CPU seconds per viewpoint overall and per stage, the
+workers' busy share and the orchestration share of the flow's wall time.
 Run: .venv/bin/python benchmarks/bench_build.py [--region eixample] [--workers 1 2] [--out docs/bench/build.json]
 """
 
@@ -57,6 +59,7 @@ def timed_build(spec: RegionSpec, cfg: SpotterConfig, seed_catalog: Path, worker
             "tiles_per_min": round(60.0 * n_tiles / tiles_s, 2),
             "viewpoints_per_s": round(summary["viewpoints"] / tiles_s, 2),
             "cpu_s_per_viewpoint": round(sum(b["cpu_seconds"] for b in summary["built"]) / summary["viewpoints"], 3),
+            "throughput": summary["throughput"],  # the build summary's: busy and orchestration shares, CPU per stage
             "failed": len(summary["failed"]),
             "catalog_ok": Catalog(root).verify() == [],
             "load_avg_1m": round(os.getloadavg()[0], 1),  # other users of the CPUs during the run
