@@ -1,4 +1,5 @@
-"""The one configuration object: defaults are the paper's values; YAML files and CLI flags override.
+"""The one configuration object: its defaults are this project's measured choices (profile `default`), a named
+profile (`spotter.profiles`: `paper` holds the paper's rules) overrides them, then YAML files and CLI flags.
 
 Its `hash()` is stable across processes and Python versions (sorted-key JSON, sha256), so every tile
 records exactly which settings built it and a refresh can tell a tile built with other settings.
@@ -102,7 +103,8 @@ class TileConfig:
 
 @dataclass(frozen=True)
 class LocalizerConfig:
-    """Online engine (paper III-B); every number is the paper's default."""
+    """Online engine (paper III-B): the paper's numbers, and the settings this project added (each says so; the
+    `paper` profile turns them off)."""
 
     radius_gps_m: float = 15.0
     radius_free_m: float = 38.0
@@ -117,6 +119,9 @@ class LocalizerConfig:
     # for 2D Gaussian noise P(|d| > kσ) = exp(-k²/2), so 2 passes σ = 30 m jitter as motion on 13.5 % of
     # windows, 3 on 1.1 %)
     heading_trust_se: float = 3.0
+    # not in the paper: the noise test above, fixes implying more than 2·v_max ignored, and the GPS speed used only
+    # while the noise moves the window's displacement by less than 2 m (False: the paper's 2 m rule alone)
+    gps_motion_checks: bool = True
     heading_max_dev_deg: float = 120.0
     top_k: int = 10
     batch_size: int = 3
@@ -153,26 +158,43 @@ class LocalizerConfig:
     early_stop_inliers: int = 40
     neighbour_boost: float = 0.25
     pnp_confidence: float = 0.999
-    max_camera_height_m: float = 10.0
+    max_camera_height_m: float = 10.0  # PnP camera farther than this from the ground is refused (0: no check)
     cold_start_top_k: int = 20
     # query frames wider than this are downscaled (intrinsics scaled with them): XFeat cost grows with pixels
     query_width: int = 640
+    # not in the paper: how the query's working width is chosen. 'database': so that its focal length in pixels
+    # matches the database tiles' (`focal_px`; XFeat is not scale invariant beyond about an octave), within
+    # [query_width_min, query_width_max] and never wider than the frame; 'fixed' (and tiles that record no
+    # focal_px): downscaled to query_width. The floor keeps a finer query than a coarse database: matched down to
+    # 336 px on the simulator's street-view database, SpotterGPS localized 26 of 200 frames instead of 85
+    # (docs/localize.md, docs/bench/query-scale.json)
+    query_scale: str = "database"
+    query_width_min: int = 640
+    query_width_max: int = 1920
     # GPS mode: centre the search on the GPS fix fused with the Kalman prediction (product of the two
     # Gaussians) instead of the raw fix, so a noisy fix does not push the window off a well-tracked position
     fuse_gps_prior: bool = True
+    # GPS mode: a frame between two fixes searches around the latest fix with its reported σ (the paper's "current GPS
+    # reading") instead of the filter's state, so no frame's prior depends on another frame's result
+    hold_gps_fix: bool = False
     track_prediction: bool = True
     # GPS mode: drop the filter and re-acquire when the mean of the GPS fixes' offsets from it over the window
     # exceeds 3·σ_GPS/√n + margin (a lock on a look-alike facade far from where the GPS keeps saying it is)
+    # (gps_check_min_fixes 0: never)
     gps_check_window_s: float = 10.0
     gps_check_min_fixes: int = 3
     gps_check_margin_m: float = 15.0
     # acquisition (no filter yet): a first PnP position starts the filter only once a second one, within
-    # `confirm_window_s`, lies within v_max·Δt + `confirm_radius_m` of it (one look-alike facade is not enough)
+    # `confirm_window_s`, lies within v_max·Δt + `confirm_radius_m` of it (one look-alike facade is not enough;
+    # confirm_window_s 0: the first accepted PnP position starts the filter, as in the paper)
     confirm_window_s: float = 3.0
     confirm_radius_m: float = 5.0
     # GPS-free without a track (a start a user has, or a lost track): the search radius is 38·λ + k·σ of the
     # acquisition prior, and a first PnP position farther than that from the prior is rejected
     start_sigma_k: float = 3.0
+    # ... and the acquisition radius grows by v_max·|t − t0| while no track is held (False: 38·λ + k·σ only; the
+    # acquisition gate keeps v_max·Δt_succ + m_PnP, the paper's GPS-free gate)
+    acquire_window_growth: bool = True
     # coverage floor (not in the paper): the search always reaches the nearest `coverage_places` viewpoint positions,
     # and tiles are loaded at least `coverage_reach_m` around the centre so those are found (2x the 30 m spacing)
     coverage_places: int = 2
@@ -181,6 +203,11 @@ class LocalizerConfig:
     # long without a success (0: never), drop the filter and re-acquire from its last position
     lost_rejections: int = 4
     lost_after_s: float = 8.0
+    # jump gate (paper III-B4): the paper rejects when the filtered position moves too far, ‖ĝ_t⁺ − ĝ_{t−1}⁺‖ > τ;
+    # this project gates the raw PnP position, ‖z_t − ĝ_{t−1}⁺‖ > τ (False), which a Kalman gain < 1 cannot dilute
+    gate_on_filtered: bool = False
+    # GPS mode: τ takes the tighter of σ_GPS and the filter's own σ (not in the paper; False: σ_GPS, the paper's)
+    gate_filter_sigma: bool = True
 
 
 @dataclass(frozen=True)
@@ -219,26 +246,42 @@ class SpotterConfig:
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> SpotterConfig:
-        p = Path(path)
-        if not p.is_file():
-            raise InputError(f"config file not found: {p}")
-        try:
-            data = yaml.safe_load(p.read_text()) or {}
-        except yaml.YAMLError as exc:
-            raise InputError(f"config file {p} is not valid YAML: {str(exc).splitlines()[0]}") from exc
-        if not isinstance(data, dict):
-            raise InputError(f"config file {p} must hold a mapping of sections")
-        return cls().override(data)
+        return cls().override(_read_yaml(path))
 
     @classmethod
-    def load(cls, path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> SpotterConfig:
-        """Defaults, then the YAML file (if any), then CLI overrides."""
-        cfg = cls.from_yaml(path) if path else cls()
+    def load(
+        cls, path: str | Path | None = None, overrides: dict[str, Any] | None = None, profile: str = "default"
+    ) -> SpotterConfig:
+        """Defaults, then the named profile (`spotter.profiles`), then the YAML file (if any), then CLI overrides."""
+        from spotter.profiles import profile_overrides
+
+        cfg = cls().override(profile_overrides(profile))
+        if path:
+            cfg = cfg.override(_read_yaml(path))
         return cfg.override(overrides or {})
+
+    @classmethod
+    def for_profile(cls, profile: str) -> SpotterConfig:
+        """The defaults with the named profile applied."""
+        return cls.load(None, None, profile)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> SpotterConfig:
         return cls().override(data)
+
+
+def _read_yaml(path: str | Path) -> dict[str, Any]:
+    """The mapping of sections in a YAML config file; InputError (one line) when missing or malformed."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"config file not found: {p}")
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise InputError(f"config file {p} is not valid YAML: {str(exc).splitlines()[0]}") from exc
+    if not isinstance(data, dict):
+        raise InputError(f"config file {p} must hold a mapping of sections")
+    return data
 
 
 def _merge(obj: Any, overrides: dict[str, Any], where: str) -> Any:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from spotter.bench.baselines import gps_only, odometry_only, umeyama_sim2
-from spotter.bench.gps_noise import with_gps_sigma
+from spotter.bench.gps_noise import recorded_noise, with_gps_sigma, with_recorded_gps_noise
 from spotter.bench.stamps import read_stamp, settings_key, write_stamp
 from spotter.bench.suites import SUITES, get_suite
 from spotter.errors import InputError
@@ -157,6 +157,53 @@ def test_gps_sigma_variant_has_white_noise_of_that_sigma(tmp_path):
     assert math.hypot(e - xy[0, 0], n - xy[0, 1]) < 0.01
 
 
+def _fixes(folder: Path) -> tuple[np.ndarray, list[str]]:
+    """UTM fixes of a sequence's frames that have one, and every frame's gps_sigma cell ('' without a fix)."""
+    seq = read_sequence(folder)
+    proj = Projector(EPSG)
+    xy = np.array([proj.to_utm(f.gps.lat, f.gps.lon) for f in seq.frames if f.gps is not None])
+    with open(folder / "frames.csv", newline="") as fh:
+        return xy, [r["gps_sigma"] for r in csv.DictReader(fh)]
+
+
+def test_recorded_gps_noise_is_seeded_gaussian_noise_on_the_sequences_own_fixes(tmp_path):
+    """The paper's ablation: N(0, σ²) per axis added to each recorded fix (σ = 0: the recorded GPS), the reported σ
+    the root sum of squares of the recorded one and σ; statistics computed by hand from the written file."""
+    xy = _track(2000)
+    recorded = xy + np.random.default_rng(1).normal(0, 4.0, xy.shape)  # a recorded GPS track, off the truth
+    _write_sequence(tmp_path / "src", recorded, gps_every=2)  # 1000 fixes, reported sigma 4.00, every other frame
+    src_xy, src_sigma = _fixes(tmp_path / "src")
+    assert len(src_xy) == 1000 and src_sigma.count("") == 1000
+
+    dst = with_recorded_gps_noise(tmp_path / "src", tmp_path / "n10", 10.0, seed=11)
+    assert (dst / "frames").is_symlink() and (dst / "gt.csv").read_text() == (tmp_path / "src" / "gt.csv").read_text()
+    out_xy, out_sigma = _fixes(dst)
+    d = out_xy - src_xy  # the noise added, in metres
+    n = len(d)
+    mean, std = d.sum(axis=0) / n, np.sqrt(((d - d.sum(axis=0) / n) ** 2).sum(axis=0) / (n - 1))
+    assert np.all(np.abs(mean) < 3 * 10.0 / math.sqrt(n))  # zero mean: within 3 standard errors (0.95 m)
+    assert np.all(np.abs(std / 10.0 - 1.0) < 3 / math.sqrt(2 * n))  # σ per axis within 3 standard errors (6.7 %)
+    r_axes = float(((d[:, 0] - mean[0]) * (d[:, 1] - mean[1])).sum() / ((n - 1) * std[0] * std[1]))
+    r_lag = float(np.corrcoef(d[:-1, 0], d[1:, 0])[0, 1])
+    assert abs(r_axes) < 3 / math.sqrt(n) and abs(r_lag) < 3 / math.sqrt(n)  # independent axes, white in time
+    np.testing.assert_allclose(d, recorded_noise(n, 10.0, 11), atol=1e-3)  # the documented draws, in row order
+    # frames without a fix keep none; each fix reports sqrt(4² + 10²) = 10.77 m
+    assert [c == "" for c in out_sigma] == [c == "" for c in src_sigma]
+    assert {c for c in out_sigma if c} == {"10.77"}
+    # a 3-4-5 case by hand: recorded 4 m, added 3 m -> 5 m reported
+    _, five = _fixes(with_recorded_gps_noise(tmp_path / "src", tmp_path / "n3", 3.0, seed=7))
+    assert {c for c in five if c} == {"5.00"}
+
+    again = with_recorded_gps_noise(tmp_path / "src", tmp_path / "n10b", 10.0, seed=11)
+    assert (again / "frames.csv").read_text() == (dst / "frames.csv").read_text()  # deterministic per seed
+    other = with_recorded_gps_noise(tmp_path / "src", tmp_path / "n10c", 10.0, seed=12)
+    assert (other / "frames.csv").read_text() != (dst / "frames.csv").read_text()
+    zero = with_recorded_gps_noise(tmp_path / "src", tmp_path / "n0", 0.0, seed=7)
+    assert (zero / "frames.csv").read_text() == (tmp_path / "src" / "frames.csv").read_text()  # σ = 0: recorded GPS
+    with pytest.raises(InputError, match="GPS sigma must be >= 0"):
+        with_recorded_gps_noise(tmp_path / "src", tmp_path / "neg", -1.0, seed=7)
+
+
 def test_bench_cli_refuses_bad_suite_and_out_in_one_line(run_cli, tmp_path):
     r = run_cli("bench", "--suite", "huge", "--out", tmp_path / "o")
     assert r.code == 2
@@ -185,8 +232,18 @@ def test_smoke_suite_end_to_end_and_reused(run_cli, tmp_path):
     pngs = sorted((out / "plots").glob("*.png"))
     assert {p.name for p in pngs} >= {"ape-vs-sigma.png", "ape-cdf.png", "trajectory-helsinki-tiny-seq_000.png"}
     data = json.loads((out / "results.json").read_text())
-    assert set(data) == {"suite", "world", "machine", "methods", "gps_ablation", "database"}
-    assert data["suite"] == "smoke" and data["world"] == "typical"
+    assert set(data) == {
+        "suite",
+        "world",
+        "profile",
+        "machine",
+        "methods",
+        "gps_ablation",
+        "gps_ablation_regenerated",
+        "database",
+        "paper_profile",
+    }
+    assert data["suite"] == "smoke" and data["world"] == "typical" and data["profile"] == "default"
     assert {"cpu", "cores", "ram_gib", "torch_threads", "reference", "reference_ms"} <= set(data["machine"])
     assert data["machine"]["reference_ms"] > 0
     assert set(data["methods"]) == {
@@ -210,15 +267,31 @@ def test_smoke_suite_end_to_end_and_reused(run_cli, tmp_path):
     gps = data["methods"]["SpotterGPS"]
     assert gps["fps"] > 0 and set(gps["ms_per_stage"]) == set(STAGES)
     assert sum(gps["ms_per_stage"].values()) == pytest.approx(gps["ms_per_frame"], rel=1e-3)
+    # the main ablation adds noise to the sequence's own recorded GPS: σ = 0 is the recorded GPS itself
     assert set(data["gps_ablation"]) == {"0", "30"}
+    assert data["gps_ablation"]["0"]["GPS only"] == data["methods"]["GPS only"]
     coarse = data["gps_ablation"]["30"].pop("Spotter")  # GPS-free from the σ = 30 m variant's first fix
-    assert coarse.pop("start")["sigma_m"] == 30.0
+    assert coarse.pop("start")["sigma_m"] == pytest.approx(math.hypot(first_fix.sigma_m, 30.0), abs=0.006)
     _check_scores(coarse)
-    for per in data["gps_ablation"].values():
+    assert set(data["gps_ablation_regenerated"]) == {"30"}  # the second table: GPS regenerated from the truth
+    for per in (*data["gps_ablation"].values(), *data["gps_ablation_regenerated"].values()):
         assert set(per) == {"SpotterGPS", "GPS only", "AnyLocGPS"}
         for s in per.values():
             _check_scores(s)
     assert data["gps_ablation"]["0"]["GPS only"]["ape_mean"] < data["gps_ablation"]["30"]["GPS only"]["ape_mean"]
+    # the paper profile beside them: its own database, every method, the same keys
+    paper = data["paper_profile"]
+    assert set(paper) == {"methods", "gps_ablation", "gps_ablation_regenerated", "database"}
+    assert set(paper["methods"]) == set(data["methods"])
+    assert paper["gps_ablation"] == {} and paper["gps_ablation_regenerated"] == {}  # smoke: native sequences only
+    for s in paper["methods"].values():
+        s.pop("start", None)
+        _check_scores(s)
+    assert paper["methods"]["SpotterGPS"]["ms_per_stage"]["matching"] > 0
+    assert set(paper["database"]) == DB_KEYS and paper["database"]["viewpoints"] == db_viewpoints(data)
+    assert paper["database"]["filtered_share"]["consistent"] == 0.0  # no multi-view check in the paper profile
+    paper_db = out / "worlds" / "typical" / "profiles" / "paper" / "db" / "helsinki-tiny-xfeat"
+    assert (paper_db / "catalog.json").is_file()
     db = data["database"]
     assert set(db) == DB_KEYS and db["tiles"] >= 1 and db["viewpoints"] > 0
     assert db["bytes_per_viewpoint"] == pytest.approx(db["bytes"] / db["viewpoints"])
@@ -227,16 +300,25 @@ def test_smoke_suite_end_to_end_and_reused(run_cli, tmp_path):
     assert all(0.0 <= v < 1.0 for v in db["filtered_share"].values())
     md = (out / "results.md").read_text()
     assert "Table III" in md and "Table IV" in md and "first GPS fix" in md and "× reference" in md
+    assert "own recorded GPS" in md and "Table IV-b — GPS regenerated from the ground truth" in md
+    assert "# Profile `paper`" in md and "Table III — overall accuracy and speed, profile paper" in md
 
     catalog = out / "worlds" / "typical" / "db" / "helsinki-tiny-xfeat"
     before = (json.loads((catalog / "catalog.json").read_text())["version"], (catalog / "catalog.parquet").read_bytes())
     r2 = run_cli("bench", "--suite", "smoke", "--out", out)
     assert r2.code == 0, r2.err
-    assert "database helsinki-tiny-xfeat: reused" in r2.err
+    assert r2.err.count("database helsinki-tiny-xfeat: reused") == 2  # both profiles' databases
     after = (json.loads((catalog / "catalog.json").read_text())["version"], (catalog / "catalog.parquet").read_bytes())
     assert after == before  # no rebuild: same catalog version and records
-    again = json.loads((out / "results.json").read_text())["methods"]
-    assert {n: {k: v for k, v in s.items() if k != "start"} for n, s in again.items()} == data["methods"]  # reused
+    again = json.loads((out / "results.json").read_text())
+    assert {n: {k: v for k, v in s.items() if k != "start"} for n, s in again["methods"].items()} == data["methods"]
+    assert {n: {k: v for k, v in s.items() if k != "start"} for n, s in again["paper_profile"]["methods"].items()} == (
+        paper["methods"]
+    )  # reused
+
+
+def db_viewpoints(data: dict) -> int:
+    return data["database"]["viewpoints"]
 
 
 def test_pooled_scores_give_time_per_frame_and_per_stage_from_the_trajectory(tmp_path):

@@ -73,7 +73,7 @@ def plot_ape_vs_sigma(path: Path, ablation: dict[str, dict[str, dict[str, Any]]]
         if pts:
             xs, ys = zip(*pts, strict=True)
             ax.plot(xs, ys, "o-", label=name)
-    ax.set_xlabel("GPS noise σ (m)")
+    ax.set_xlabel("GPS noise σ (m) added to the recorded GPS")
     ax.set_ylabel("mean APE (m)")
     _finish(plt, fig, ax, path)
 
@@ -81,7 +81,8 @@ def plot_ape_vs_sigma(path: Path, ablation: dict[str, dict[str, dict[str, Any]]]
 def _finish(plt, fig, ax, path: Path) -> None:
     """Grid, legend, layout, save and close: the common ending of the line plots."""
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    if ax.get_legend_handles_labels()[0]:  # an ablation with no σ levels draws no lines
+        ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

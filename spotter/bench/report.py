@@ -33,16 +33,16 @@ def _bytes(n: float) -> str:
     return f"{n:.1f} GiB"
 
 
-def _speed_lines(data: dict[str, Any]) -> list[str]:
+def _speed_lines(data: dict[str, Any], machine: dict[str, Any]) -> list[str]:
     """Per-stage time of each timed method, and its frame time as a multiple of the reference extraction."""
-    ref = data["machine"].get("reference_ms")
+    ref = machine.get("reference_ms")
     timed = {name: s for name, s in data["methods"].items() if s.get("ms_per_stage")}
     if not timed:
         return []
     stages = list(next(iter(timed.values()))["ms_per_stage"])
     lines = [
         "",
-        f"Time per frame (ms) by stage; the reference is {data['machine'].get('reference', '–')}: "
+        f"Time per frame (ms) by stage; the reference is {machine.get('reference', '–')}: "
         f"{_num(ref, 1)} ms on this machine in this run.",
         "",
     ]
@@ -54,46 +54,84 @@ def _speed_lines(data: dict[str, Any]) -> list[str]:
     return lines
 
 
-def markdown(state: BenchState, data: dict[str, Any], plots: list[Path]) -> str:
-    """The results.md text: set-up, Table III, Table IV, database, sequences, method notes and plots."""
+NOISE_TITLE = (
+    "## Table IV — GPS-noise ablation (the paper's protocol: zero-mean Gaussian noise σ per axis added to each "
+    "sequence's own recorded GPS; σ = 0 is the recorded GPS; each fix reports sqrt(σ_recorded² + σ²))"
+)
+REGENERATED_TITLE = (
+    "## Table IV-b — GPS regenerated from the ground truth with white noise σ (not the paper's protocol: the recorded "
+    "bias and multipath are gone; each fix reports σ)"
+)
+
+
+def _tables(data: dict[str, Any], machine: dict[str, Any], suffix: str = "") -> list[str]:
+    """Table III (with the speed by stage), Table IV and Table IV-b of one profile's results."""
+    lines = [
+        f"## Table III — overall accuracy and speed{suffix}",
+        "",
+        f"| Method {SCORE_HEAD}",
+        f"|---{SCORE_RULE}",
+    ]
+    lines += [f"| {name} {_score_cells(s)}" for name, s in data["methods"].items()]
+    lines += _speed_lines(data, machine)
+    for title, key in ((NOISE_TITLE, "gps_ablation"), (REGENERATED_TITLE, "gps_ablation_regenerated")):
+        if not data.get(key):
+            continue
+        lines += ["", title.replace(" (", f"{suffix} (", 1) if suffix else title, ""]
+        lines += [f"| σ (m) | Method {SCORE_HEAD}", f"|---:|---{SCORE_RULE}"]
+        for sigma, per_method in data[key].items():
+            lines += [f"| {sigma} | {name} {_score_cells(s)}" for name, s in per_method.items()]
+    return lines
+
+
+def _database_rows(states: list[BenchState]) -> list[str]:
+    lines = [
+        "| Profile | City | Backend | Tiles | Viewpoints | Size | Bytes/viewpoint | Build (s) | Viewpoints/s | Built |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    for state in states:
+        for db in state.databases:
+            st = db.stats
+            per_vp = st["bytes"] / st["viewpoints"] if st["viewpoints"] else None
+            rate = st["viewpoints"] / db.build_seconds if db.build_seconds > 0 else None
+            lines.append(
+                f"| {state.profile} | {db.city} | {db.backend} | {st['tiles']} | {st['viewpoints']} | "
+                f"{_bytes(st['bytes'])} | {_num(per_vp, 0)} | {db.build_seconds:.0f} | {_num(rate, 2)} | "
+                f"{'reused' if db.reused else 'this run'} |"
+            )
+    return lines
+
+
+def markdown(
+    state: BenchState, data: dict[str, Any], plots: list[Path], extra: dict[str, BenchState] | None = None
+) -> str:
+    """The results.md text: set-up, Table III, Table IV (and IV-b), database, each other profile's tables (results.json
+    `<profile>_profile`), sequences, method notes and plots."""
+    extra = extra or {}
     m = data["machine"]
+    every = [state, *extra.values()]
+    beside = ", ".join(f"`{p}`" for p in extra)
     lines = [
         f"# Spotter benchmark — suite `{data['suite']}`",
         "",
         f"Machine: {m['cpu']}, {m['cores']} cores, {m['ram_gib']} GiB RAM, torch {m['torch']} with "
         f"{m['torch_threads']} threads, {m['os']}; 1-min load average {m['load_avg_1m']} at the start "
         "(the CPUs may be shared, so speeds are lower bounds).",
-        f"Wall time of this run: {state.wall_seconds:.0f} s ({state.reused['done']} runs computed, "
-        f"{state.reused['reused']} reused). All data is simulated (`spotter.sim`); APE is the horizontal position "
+        f"Wall time of this run: {sum(s.wall_seconds for s in every):.0f} s "
+        f"({sum(s.reused['done'] for s in every)} runs computed, {sum(s.reused['reused'] for s in every)} reused). "
+        "All data is simulated (`spotter.sim`); APE is the horizontal position "
         "error against ground truth over the frames that have an estimate (the last column: how many do), R@k the "
         "fraction of all frames within k m, FPS the localizer's own per-frame time (image decode excluded); – "
         "where a method does no per-frame computation (GPS only, odometry).",
         "",
-        "## Table III — overall accuracy and speed",
+        f'Profile of these tables: `{data.get("profile", state.profile)}` (`spotter.profiles`, README "Profiles: '
+        'default vs paper")'
+        + (f"; beside them the tables of profile {beside}, each with its own databases." if extra else "."),
         "",
-        f"| Method {SCORE_HEAD}",
-        f"|---{SCORE_RULE}",
     ]
-    lines += [f"| {name} {_score_cells(s)}" for name, s in data["methods"].items()]
-    lines += _speed_lines(data)
-    lines += ["", "## Table IV — GPS-noise ablation (white noise σ regenerated on ground truth)", ""]
-    lines += [f"| σ (m) | Method {SCORE_HEAD}", f"|---:|---{SCORE_RULE}"]
-    for sigma, per_method in data["gps_ablation"].items():
-        lines += [f"| {sigma} | {name} {_score_cells(s)}" for name, s in per_method.items()]
+    lines += _tables(data, m)
     lines += ["", "## Database size and build cost", ""]
-    lines += [
-        "| City | Backend | Tiles | Viewpoints | Size | Bytes/viewpoint | Build (s) | Viewpoints/s | Built |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---|",
-    ]
-    for db in state.databases:
-        st = db.stats
-        per_vp = st["bytes"] / st["viewpoints"] if st["viewpoints"] else None
-        rate = st["viewpoints"] / db.build_seconds if db.build_seconds > 0 else None
-        lines.append(
-            f"| {db.city} | {db.backend} | {st['tiles']} | {st['viewpoints']} | {_bytes(st['bytes'])} | "
-            f"{_num(per_vp, 0)} | {db.build_seconds:.0f} | {_num(rate, 2)} | "
-            f"{'reused' if db.reused else 'this run'} |"
-        )
+    lines += _database_rows([state, *extra.values()])
     d = data["database"]
     lines += [
         "",
@@ -104,6 +142,7 @@ def markdown(state: BenchState, data: dict[str, Any], plots: list[Path]) -> str:
         "",
         *_quality_lines(d),
         *_world_lines(data),
+        *_profile_lines(data, extra),
         "## Sequences",
         "",
         "| Set | City | Sequences | Length (s) | Size | GPS σ (m) | GPS bias σ (m) | Multipath |",
@@ -115,14 +154,33 @@ def markdown(state: BenchState, data: dict[str, Any], plots: list[Path]) -> str:
             f"| {name} | {spec['city']} | {spec['count']} | {spec['seconds']:g} | {spec['width']}x{spec['height']} | "
             f"{g['sigma']:g} | {g['bias']:g} | {'yes' if g['multipath'] else 'no'} |"
         )
-    lines += ["", "Build settings per city (overrides of the paper's defaults):", ""]
+    lines += ["", "Build settings per city (overrides of each profile's settings):", ""]
     lines += [f"- {c}: `{json.dumps(s.get('build') or {})}`" for c, s in state.suite["cities"].items()]
+    for name in extra:
+        more = (state.suite.get("profiles") or {}).get(name, {}).get("build")
+        if more:
+            lines.append(f"- every city, profile {name}, on top: `{json.dumps(more)}`")
     lines += ["", "## Methods", ""]
     lines += [f"- **{m.name}**: {m.note}." for m in state.methods.values()]
-    lines += [f"- Note: {n}." for n in state.notes]
+    lines += [f"- Note: {n}." for n in dict.fromkeys(n for s in [state, *extra.values()] for n in s.notes)]
     lines += ["", "## Plots", ""]
     lines += [f"![{p.stem}]({p.relative_to(state.out).as_posix()})" for p in plots]
     return "\n".join(lines) + "\n"
+
+
+def _profile_lines(data: dict[str, Any], extra: dict[str, BenchState]) -> list[str]:
+    """Each other profile's Table III, IV (and IV-b) and its main database's landmark quality."""
+    lines: list[str] = []
+    for name in extra:
+        part = data[f"{name}_profile"]
+        lines += [
+            f"# Profile `{name}` (`--profile {name}`: results.json `{name}_profile`)",
+            "",
+            *_tables(part, data["machine"], f", profile {name}"),
+            "",
+            *_quality_lines(part["database"]),
+        ]
+    return lines
 
 
 def _quality_lines(d: dict[str, Any]) -> list[str]:
@@ -171,9 +229,11 @@ def _world_lines(data: dict[str, Any]) -> list[str]:
     return lines + [""]
 
 
-def write_report(state: BenchState, data: dict[str, Any], plots: list[Path]) -> tuple[Path, Path]:
-    """Write OUT/results.json and OUT/results.md; returns their paths."""
+def write_report(
+    state: BenchState, data: dict[str, Any], plots: list[Path], extra: dict[str, BenchState] | None = None
+) -> tuple[Path, Path]:
+    """Write OUT/results.json and OUT/results.md; returns their paths (`extra`: the other profiles' runs)."""
     js, md = state.out / "results.json", state.out / "results.md"
     atomic_write_json(js, data, indent=1)
-    atomic_write_text(md, markdown(state, data, plots))
+    atomic_write_text(md, markdown(state, data, plots, extra))
     return js, md

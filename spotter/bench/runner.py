@@ -1,8 +1,11 @@
 """Run a suite end to end, resumably: cities -> databases -> sequences (+ GPS-σ variants) -> method runs -> scores.
 
-Layout under OUT: sequences/<set>/seq_NNN/ and sequences/<set>/sigma-<σ>/seq_NNN/ (shared by every world), and
-per world (map and pose error level) worlds/<world>/: cities/<city>/, db/<city>-<backend>/ (catalogs),
-runs/<method>/<set>/<seq>/<variant>.csv, queries/ (cached descriptors).
+Layout under OUT: sequences/<set>/seq_NNN/, sequences/<set>/noise-<σ>/seq_NNN/ (the paper's ablation: noise added to
+the recorded GPS) and sequences/<set>/sigma-<σ>/seq_NNN/ (GPS regenerated from the truth), shared by every world and
+profile; per world (map and pose error level) worlds/<world>/: cities/<city>/, and for the `default` profile
+db/<city>-<backend>/ (catalogs), runs/<method>/<set>/<seq>/<variant>.csv, queries/ (cached descriptors); another
+profile (`spotter.profiles`: its own databases, since its build settings differ) keeps those three under
+worlds/<world>/profiles/<profile>/.
 Every output carries a stamp (spotter.bench.stamps); one that exists with a matching key is reused.
 Building and inspecting catalogs is injected (`CatalogOps`), so this library module imports neither Prefect,
 Dask nor the catalog package: the CLI passes the real Prefect flow on a local Dask cluster and the catalog.
@@ -21,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from spotter.bench.baselines import QueryDescriptors, describe_queries
-from spotter.bench.gps_noise import with_gps_sigma
+from spotter.bench.gps_noise import with_gps_sigma, with_recorded_gps_noise
 from spotter.bench.machine import REFERENCE, machine_info, reference_ms
 from spotter.bench.methods import MethodSpec, RunInputs, start_record, suite_methods
 from spotter.bench.scoring import pooled_scores
@@ -32,8 +35,9 @@ from spotter.eval.landmarks import error_histogram, filtered_share, summarise_hi
 from spotter.localize.output import write_all
 from spotter.localize.sequence import read_sequence
 from spotter.localize.tilestore import TileStore, open_source
+from spotter.profiles import PROFILE_DEFAULT
 
-NATIVE = "native"  # the sequence as rendered (its own GPS model), as opposed to a regenerated σ variant
+NATIVE = "native"  # the sequence as rendered (its own GPS model), as opposed to a σ variant
 
 
 @dataclass(frozen=True)
@@ -87,6 +91,8 @@ class BenchState:
     out: Path
     machine: dict[str, Any]
     world: str = "typical"  # the map and street-view pose error level the databases were built in
+    profile: str = PROFILE_DEFAULT  # the named configuration (spotter.profiles) of databases and localizer
+    root: Path | None = None  # where this world's and profile's databases, queries and runs live
     databases: list[Database] = field(default_factory=list)
     sequences: list[SequenceRun] = field(default_factory=list)
     runs: dict[tuple[str, str], list[tuple[Path, Path]]] = field(default_factory=dict)  # (method, variant) -> runs
@@ -103,7 +109,19 @@ def slug(name: str) -> str:
 
 
 def sigma_variant(sigma: float) -> str:
+    """The variant with GPS regenerated from the ground truth with white noise σ (the second ablation table)."""
     return f"sigma-{sigma:g}"
+
+
+def noise_variant(sigma: float) -> str:
+    """The variant with noise σ added to the sequence's own recorded GPS (the paper's protocol, the main table)."""
+    return f"noise-{sigma:g}"
+
+
+def profile_root(out: Path, world: str, profile: str) -> Path:
+    """Where a world's databases, query descriptors and runs of a profile live (`default`: the world's folder)."""
+    root = out / "worlds" / world
+    return root if profile == PROFILE_DEFAULT else root / "profiles" / profile
 
 
 def _count(state: BenchState, reused: bool) -> None:
@@ -135,9 +153,19 @@ def ensure_city(
     return folder, key
 
 
-def city_config(spec: dict[str, Any], backend: str) -> SpotterConfig:
-    """The database and localizer settings of a city: its build overrides, with this feature backend."""
-    return SpotterConfig().override(spec.get("build") or {}).override({"features": {"backend": backend}})
+def city_config(
+    spec: dict[str, Any], backend: str, profile: str = PROFILE_DEFAULT, extra: dict[str, Any] | None = None
+) -> SpotterConfig:
+    """The database and localizer settings of a city: the profile, the city's build overrides, the suite's `extra`
+    overrides for this profile, with this feature backend (matched with mnn where the profile asks for LightGlue and
+    this project has no LightGlue weights for the backend, e.g. sift)."""
+    from spotter.vision.matching import LIGHTGLUE_WEIGHTS
+
+    cfg = SpotterConfig.for_profile(profile).override(spec.get("build") or {}).override(extra or {})
+    features: dict[str, Any] = {"backend": backend}
+    if cfg.features.matcher == "lightglue" and (backend not in LIGHTGLUE_WEIGHTS or backend == "superpoint"):
+        features["matcher"] = "mnn"
+    return cfg.override({"features": features})
 
 
 def ensure_database(
@@ -205,8 +233,10 @@ def ensure_sequences(
     city_key: str,
     sigmas: list[float],
     log: Callable[[str], None],
+    regenerated: list[float] | None = None,
 ) -> list[SequenceRun]:
-    """The rendered sequences of a set (rendered unless reusable) and their regenerated-GPS σ variants."""
+    """The rendered sequences of a set (rendered unless reusable), their variants with noise σ added to the recorded
+    GPS (`sigmas`, the paper's protocol) and with GPS regenerated from the truth (`regenerated`, default: none)."""
     from spotter.sim.city import SimCity
     from spotter.sim.sequences import QueryCamera, write_sequences
 
@@ -238,6 +268,13 @@ def ensure_sequences(
         native_key = settings_key([key, seq_dir.name])
         runs.append(SequenceRun(set_name, seq_dir.name, NATIVE, seq_dir, native_key, seq_dir, native_key))
         for sigma in sigmas:
+            dst = folder / noise_variant(sigma) / seq_dir.name
+            vkey = settings_key([key, seq_dir.name, "recorded", sigma])
+            if read_stamp(dst, vkey) is None:
+                with_recorded_gps_noise(seq_dir, dst, sigma, int(vkey[:8], 16))
+                write_stamp(dst, vkey)
+            runs.append(SequenceRun(set_name, seq_dir.name, noise_variant(sigma), dst, vkey, seq_dir, native_key))
+        for sigma in regenerated or []:
             dst = folder / sigma_variant(sigma) / seq_dir.name
             vkey = settings_key([key, seq_dir.name, sigma])
             if read_stamp(dst, vkey) is None:
@@ -270,7 +307,7 @@ def _queries(out: Path, db: Database, run: SequenceRun, cfg: SpotterConfig) -> C
 
 def _runs_on(method: MethodSpec, variant: str, coarse: str | None) -> bool:
     """Every method runs on the native sequence, GPS methods on every σ variant, a GPS-free method with a coarse
-    start also on the largest σ variant (`coarse`)."""
+    start also on the main ablation's largest σ variant (`coarse`)."""
     return variant == NATIVE or method.uses_gps or (method.coarse_start and variant == coarse)
 
 
@@ -284,16 +321,8 @@ def run_method(
     log: Callable[[str], None],
 ) -> Path:
     """One method on one sequence variant: its trajectory CSV, reused when the stamp matches."""
-    csv = (
-        state.out
-        / "worlds"
-        / state.world
-        / "runs"
-        / slug(method.name)
-        / run.set_name
-        / run.seq_id
-        / f"{run.variant}.csv"
-    )
+    root = state.root or profile_root(state.out, state.world, state.profile)
+    csv = root / "runs" / slug(method.name) / run.set_name / run.seq_id / f"{run.variant}.csv"
     db_state = [db.key, db.built_at]  # a rebuilt or resumed database invalidates the runs against the old one
     key = settings_key(
         {"method": method.name, "start": method.start, "db": db_state, "seq": run.key, "localizer": cfg.to_dict()}
@@ -335,46 +364,74 @@ def run_suite(
     ops: CatalogOps,
     log: Callable[[str], None] = print,
     world: str = "typical",
+    profile: str = PROFILE_DEFAULT,
 ) -> BenchState:
-    """Build or reuse everything the suite needs in one world, run every method on every sequence variant.
+    """Build or reuse everything the suite needs in one world with one profile, run every method on every sequence
+    variant.
 
-    Cities, databases, query descriptors and runs live under OUT/worlds/<world>/; the rendered sequences (the
-    query side, made from the true city) under OUT/sequences/ are shared by every world.
+    Cities live under OUT/worlds/<world>/, databases, query descriptors and runs under the profile's folder there
+    (`profile_root`); the rendered sequences (the query side, made from the true city) and their GPS variants under
+    OUT/sequences/ are shared by every world and profile. A profile other than `default` applies the suite's
+    `profiles.<profile>` entry: `build` overrides for its databases, and `sigmas` / `regenerated_sigmas` instead of
+    the suite's.
     """
     tic = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
-    root = out / "worlds" / world
+    world_root = out / "worlds" / world
+    root = profile_root(out, world, profile)
     machine = machine_info()
     machine["reference"], machine["reference_ms"] = REFERENCE, reference_ms()
-    state = BenchState(suite_name, suite, out, machine, world)
+    state = BenchState(suite_name, suite, out, machine, world, profile, root)
     backends = available_backends(list(suite["backends"]), state.notes)
     state.methods = suite_methods(backends)
-    sigmas = [float(s) for s in suite["sigmas"]]
+    sigmas, regenerated = suite_sigmas(suite, profile)
+    extra = profile_settings(suite, profile).get("build") or {}
     cities: dict[str, tuple[Path, str]] = {}
     dbs: dict[tuple[str, str], Database] = {}
     for name, spec in suite["cities"].items():
-        cities[name] = ensure_city(root, name, spec, world, log)
+        cities[name] = ensure_city(world_root, name, spec, world, log)
         state.cities[name] = cities[name][0]
         for b in backends:
-            cfg = city_config(spec, b)
+            cfg = city_config(spec, b, profile, extra)
+            wanted = SpotterConfig.for_profile(profile).features.matcher
+            note = f"profile '{profile}': {b} features match with {cfg.features.matcher} (no {wanted} weights for {b})"
+            if cfg.features.matcher != wanted and note not in state.notes:
+                state.notes.append(note)
             db = ensure_database(root, name, *cities[name], cfg, int(suite.get("workers", 2)), ops, state.notes, log)
             dbs[(name, b)] = db
             state.databases.append(db)
     for set_name, spec in suite["sequences"].items():
         city = spec["city"]
-        runs = ensure_sequences(out, set_name, spec, cities[city][0], truth_key(suite["cities"][city]), sigmas, log)
+        truth = truth_key(suite["cities"][city])
+        runs = ensure_sequences(out, set_name, spec, cities[city][0], truth, sigmas, log, regenerated)
         state.sequences += runs
-        coarse = sigma_variant(max(sigmas)) if sigmas else None
+        coarse = noise_variant(max(sigmas)) if sigmas else None
         for run in runs:
             for method in state.methods.values():
                 if not _runs_on(method, run.variant, coarse):
                     continue
                 db = dbs[(city, method.backend)]
-                cfg = city_config(suite["cities"][city], method.backend)
+                cfg = city_config(suite["cities"][city], method.backend, profile, extra)
                 csv = run_method(state, method, db, run, cfg, _queries(root, db, run, cfg), log)
                 state.runs.setdefault((method.name, run.variant), []).append((csv, run.folder / "gt.csv"))
     state.wall_seconds = time.perf_counter() - tic
     return state
+
+
+def profile_settings(suite: dict[str, Any], profile: str) -> dict[str, Any]:
+    """The suite's `profiles.<profile>` entry ({} for `default`, whose settings are the suite's own)."""
+    if profile == PROFILE_DEFAULT:
+        return {}
+    return dict((suite.get("profiles") or {}).get(profile) or {})
+
+
+def suite_sigmas(suite: dict[str, Any], profile: str = PROFILE_DEFAULT) -> tuple[list[float], list[float]]:
+    """The σ levels of the main ablation (noise added to the recorded GPS) and of the regenerated-GPS table, for a
+    profile (its `profiles.<profile>` entry may set fewer; regenerated defaults to the main levels)."""
+    own = profile_settings(suite, profile)
+    sigmas = own.get("sigmas", suite["sigmas"])
+    regenerated = own.get("regenerated_sigmas", suite.get("regenerated_sigmas", sigmas))
+    return [float(s) for s in sigmas], [float(s) for s in regenerated]
 
 
 def landmark_quality(db: Database, city_dir: Path) -> tuple[list[int], list[dict[str, int]]]:
@@ -439,18 +496,36 @@ def method_scores(state: BenchState, variant: str) -> dict[str, Any]:
     return out
 
 
+def ablations(state: BenchState) -> dict[str, Any]:
+    """The two GPS-σ tables: `gps_ablation`, noise added to each sequence's own recorded GPS (the paper's protocol;
+    its largest σ also holds GPS-free Spotter started from that variant's first fix), and
+    `gps_ablation_regenerated`, GPS regenerated from the ground truth with white noise."""
+    sigmas, regenerated = suite_sigmas(state.suite, state.profile)
+    return {
+        "gps_ablation": {f"{s:g}": method_scores(state, noise_variant(s)) for s in sigmas},
+        "gps_ablation_regenerated": {f"{s:g}": method_scores(state, sigma_variant(s)) for s in regenerated},
+    }
+
+
 def results(state: BenchState) -> dict[str, Any]:
-    """results.json: the suite, the machine, pooled scores per method, the GPS-σ ablation and the database cost
-    (the ablation's largest σ also holds GPS-free Spotter started from that variant's first fix)."""
-    main_backend = next(iter(state.methods.values())).backend
-    sigmas = [float(s) for s in state.suite["sigmas"]]
-    ablation = {f"{sigma:g}": method_scores(state, sigma_variant(sigma)) for sigma in sigmas}
+    """results.json: the suite, the world, the profile of these tables, the machine, pooled scores per method, the
+    two GPS-σ tables and the database cost."""
     return {
         "suite": state.suite_name,
         "world": state.world,
+        "profile": state.profile,
         "machine": state.machine,
+        **profile_results(state),
+    }
+
+
+def profile_results(state: BenchState) -> dict[str, Any]:
+    """One profile's tables: pooled scores per method, the two GPS-σ tables and its main database's record
+    (results.json's own, and `paper_profile` beside them)."""
+    main_backend = next(iter(state.methods.values())).backend
+    return {
         "methods": method_scores(state, NATIVE),
-        "gps_ablation": ablation,
+        **ablations(state),
         "database": database_summary([d for d in state.databases if d.backend == main_backend], state.cities),
     }
 

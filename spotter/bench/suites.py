@@ -5,7 +5,14 @@ A suite dict has
 - `sequences`: name -> {city, count, seconds, seed, width, height, gps: {sigma, bias, multipath, hz}};
 - `backends`: local-feature backends a database is built with (the first is Spotter's; the others are the
   feature-backend ablation of SpotterGPS);
-- `sigmas`: the GPS-noise ablation levels in metres (white noise only, regenerated on the ground truth);
+- `sigmas`: the GPS-noise ablation levels in metres: zero-mean Gaussian noise added to each sequence's own recorded
+  GPS (the paper's protocol; σ = 0 is the recorded GPS);
+- `regenerated_sigmas` (default: `sigmas`): the levels of the second table, GPS regenerated from the ground truth
+  with white noise (not the paper's protocol: it drops the recorded bias and multipath);
+- `profiles`: per named configuration other than `default` (`spotter.profiles`; `spotter bench` runs `paper` beside
+  `default`), `build` overrides of its databases on top of the cities' and its own `sigmas` / `regenerated_sigmas`
+  (LightGlue against up to 10 000 database keypoints costs seconds per frame on two cores, so the small suites
+  run the paper profile on fewer variants);
 - `workers`: Dask worker processes of each database build;
 - `worlds`: map and street-view pose error levels (`spotter.sim` map-error levels) the databases are built in;
   the first is the main world (every method, backend and σ), the others run SpotterGPS and Spotter on the
@@ -21,7 +28,7 @@ from typing import Any
 
 from spotter.errors import InputError
 
-# a lighter database than the paper's defaults so the small suites finish in minutes on two cores
+# a lighter database than the default settings so the small suites finish in minutes on two cores
 FAST_BUILD: dict[str, Any] = {
     "sampling": {"spacing_m": 30.0, "views_segment": 4, "views_intersection": 8},
     "imagery": {"width": 480, "height": 360},
@@ -57,8 +64,14 @@ SUITES: dict[str, dict[str, Any]] = {
         },
         "backends": ["xfeat"],
         "sigmas": [0.0, 30.0],
+        "regenerated_sigmas": [30.0],
         "workers": 1,
         "worlds": ["typical"],
+        # the tiny database (TINY_BUILD: 512 keypoints, VLAD-8) for the paper profile too, 256 query keypoints
+        # (LightGlue costs about N x M), native sequences only: a test of the paths, not of the paper's numbers
+        "profiles": {
+            "paper": {"build": {"features": {"query_max_keypoints": 256}}, "sigmas": [], "regenerated_sigmas": []}
+        },
     },
     "quick": {
         "cities": {"helsinki-small": {"layout": "helsinki", "seed": 0, "bbox": HELSINKI_SMALL, "build": FAST_BUILD}},
@@ -77,6 +90,8 @@ SUITES: dict[str, dict[str, Any]] = {
         "sigmas": SIGMAS,
         "workers": 2,
         "worlds": ["typical"],
+        # the paper profile on the same lighter database settings (FAST_BUILD) as the default's, native sequences only
+        "profiles": {"paper": {"sigmas": [], "regenerated_sigmas": []}},
     },
     "paper": {
         "cities": {
@@ -117,6 +132,9 @@ SUITES: dict[str, dict[str, Any]] = {
         "sigmas": SIGMAS,
         "workers": 2,
         "worlds": ["typical", "none", "poor"],
+        # every method on the native sequences; its σ tables would add about 18 000 LightGlue frames per GPS method
+        # (seconds each on two cores: README "Profiles: default vs paper"), so they are left out here
+        "profiles": {"paper": {"sigmas": [], "regenerated_sigmas": []}},
     },
 }
 
@@ -142,4 +160,4 @@ def get_suite(name: str, world: str | None = None) -> dict[str, Any]:
 
 def side_world(suite: dict[str, Any]) -> dict[str, Any]:
     """The suite as run in a side world: the first backend's database, no GPS-σ variants."""
-    return {**copy.deepcopy(suite), "backends": suite["backends"][:1], "sigmas": []}
+    return {**copy.deepcopy(suite), "backends": suite["backends"][:1], "sigmas": [], "regenerated_sigmas": []}

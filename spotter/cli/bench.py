@@ -45,6 +45,20 @@ def _catalog_ops():
     )
 
 
+BOTH = "both"
+
+
+def bench_profiles(choice: str) -> list[str]:
+    """The profiles `spotter bench --profile` runs, the main tables' first; InputError naming the choices."""
+    from spotter.profiles import PROFILES
+
+    if choice == BOTH:
+        return ["default", "paper"]
+    if choice not in PROFILES:
+        raise InputError(f"unknown profile '{choice}' (choose from {BOTH}, {', '.join(PROFILES)})")
+    return [choice]
+
+
 def bench(
     suite: str = typer.Option("quick", help="quick | paper | smoke"),
     out: Path = typer.Option(..., help="Output folder for results.json, results.md and plots."),
@@ -53,14 +67,20 @@ def bench(
         help="Run in this world only: none | typical | poor (map and street-view pose errors); default: "
         "the suite's worlds (typical first; the paper suite adds none and poor beside it).",
     ),
+    profile: str = typer.Option(
+        BOTH,
+        help="both (default): the tables of profile default, and beside them (results.json `paper_profile`) those of "
+        "profile paper, each with its own databases | default | paper: that profile's tables only.",
+    ),
 ) -> None:
     """Build databases, run every method on simulated sequences and write the paper's tables."""
     from spotter.bench.plots import write_plots
     from spotter.bench.report import write_report
-    from spotter.bench.runner import results, run_suite, side_results
+    from spotter.bench.runner import profile_results, results, run_suite, side_results
     from spotter.bench.suites import get_suite, side_world
 
     definition = get_suite(suite, world)
+    profiles = bench_profiles(profile)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out must be a folder, got the file {out}")
     t0 = time.perf_counter()
@@ -69,11 +89,16 @@ def bench(
         print(f"[bench {time.perf_counter() - t0:6.0f} s] {msg}", file=sys.stderr, flush=True)
 
     main, *others = definition["worlds"]
-    state = run_suite(suite, definition, out, _catalog_ops(), log, main)
+    first, *beside = profiles
+    state = run_suite(suite, definition, out, _catalog_ops(), log, main, first)
     data = results(state)
     for other in others:
-        side = run_suite(suite, side_world(definition), out, _catalog_ops(), log, other)
+        side = run_suite(suite, side_world(definition), out, _catalog_ops(), log, other, first)
         data.setdefault("worlds", {})[other] = side_results(side)
+    extra = {}
+    for name in beside:
+        extra[name] = run_suite(suite, definition, out, _catalog_ops(), log, main, name)
+        data[f"{name}_profile"] = profile_results(extra[name])
     plots = write_plots(state, data)
-    js, md = write_report(state, data, plots)
+    js, md = write_report(state, data, plots, extra)
     print(f"suite '{suite}' done in {time.perf_counter() - t0:.0f} s: wrote {js}, {md} and {len(plots)} plots")

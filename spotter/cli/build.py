@@ -11,6 +11,7 @@ import typer
 
 from spotter.config import SpotterConfig
 from spotter.errors import InputError
+from spotter.profiles import PROFILE_DEFAULT, PROFILE_HELP, check_imagery
 
 if TYPE_CHECKING:
     from spotter.region import RegionSpec
@@ -87,6 +88,7 @@ def build(
     workers: int = typer.Option(2, help="Local Dask worker processes."),
     dask_address: str = typer.Option(None, help="Address of an existing Dask scheduler."),
     config: Path = typer.Option(None, help="YAML configuration file."),
+    profile: str = typer.Option(PROFILE_DEFAULT, help=PROFILE_HELP),
 ) -> None:
     """Build the facade-landmark database of a region, tile by tile, and publish it in a catalog."""
     from spotter.region import RegionSpec
@@ -99,7 +101,8 @@ def build(
         overrides["tiles"] = {"size_m": tile_size}
     if features is not None:
         overrides["features"] = {"backend": features}
-    cfg = SpotterConfig.load(config, overrides)
+    cfg = SpotterConfig.load(config, overrides, profile)
+    check_imagery(cfg, imagery, profile)
     if build_region(spec, catalog, cfg, workers, dask_address)["failed"]:
         raise typer.Exit(1)
 

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING
 import typer
 
 from spotter.errors import InputError
+from spotter.profiles import PROFILE_DEFAULT, PROFILE_HELP
 
 if TYPE_CHECKING:
     from spotter.config import SpotterConfig
@@ -82,6 +83,7 @@ def localize(
         "kidnapped start with no prior; default: the sequence's first GPS fix with its σ (none without GPS).",
     ),
     config: Path = typer.Option(None, help="YAML configuration file."),
+    profile: str = typer.Option(PROFILE_DEFAULT, help=PROFILE_HELP),
     root: Path = typer.Option(
         None, help="With a bundle: the repository's root.json (given out of band) it is verified against."
     ),
@@ -103,7 +105,7 @@ def localize(
         raise InputError("--start applies to --mode free (GPS mode starts from each frame's GPS fix)")
     if out.suffix.lower() != ".csv":
         raise InputError(f"--out must be a .csv file, got {out}")
-    cfg = SpotterConfig.load(config)
+    cfg = SpotterConfig.load(config, None, profile)
     trust = BundleTrust(root, trusted) if root is not None or trusted is not None else None
     localize_to_files(db, sequence, mode, out, cfg, parse_start(start), trust)
 

@@ -122,11 +122,14 @@ class GpsHeading:
         if sxx <= 0:
             return GpsMotion(None, None)
         vel = tc @ (xy - xy.mean(axis=0)) / sxx
+        span = float(t[-1] - t[0])
+        disp = float(np.hypot(*vel)) * span
+        if not self.cfg.gps_motion_checks:  # the paper's rule alone: trusted after 2 m of displacement
+            heading = math.degrees(math.atan2(vel[0], vel[1])) % 360.0
+            return GpsMotion(heading if disp >= self.cfg.heading_min_disp_m else None, float(np.hypot(*vel)))
         if float(np.hypot(*vel)) > 2.0 * self.cfg.v_max_mps:
             # twice the fastest motion the engine allows: outlying fixes, not motion (neither is trusted)
             return GpsMotion(None, None)
-        span = float(t[-1] - t[0])
-        disp = float(np.hypot(*vel)) * span
         # standard error of the slope per axis is sigma/sqrt(Sxx); the displacement over the span scales with it
         disp_se = float(np.sqrt(np.mean(sigma**2) / sxx)) * span
         # the speed is usable when GPS noise moves the window's displacement by less than the trust distance
@@ -161,7 +164,8 @@ class GpsConsistency:
         return 3.0 * float(np.sqrt(np.mean(sigma**2) / len(sigma))) + self.cfg.gps_check_margin_m
 
     def diverged(self) -> bool:
-        if len(self.offsets) < self.cfg.gps_check_min_fixes:
+        """Whether the filter is disowned (never with `gps_check_min_fixes` 0)."""
+        if self.cfg.gps_check_min_fixes <= 0 or len(self.offsets) < self.cfg.gps_check_min_fixes:
             return False
         mean = np.mean([o[1:3] for o in self.offsets], axis=0)
         return float(np.hypot(*mean)) > self.threshold()
