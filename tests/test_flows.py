@@ -82,6 +82,12 @@ def test_build_region_on_two_local_workers(built):
     region = cat.info()["regions"]["eixample"]
     assert region["config_hash"] == small_config().hash() and region["codebooks"][0]["version"] == 1
     assert (root / "codebooks" / f"{region['codebook_id']}.npz").is_file()
+    t = summary["throughput"]  # the build's use of its workers, from the tasks' own clocks
+    assert t["workers"] == 2 and t["viewpoints"] == summary["viewpoints"] and t["codebook_s"] > 0
+    assert 0 < t["busy_share"] <= 1 and t["orchestration_share"] == pytest.approx(1 - t["busy_share"], abs=1e-3)
+    stages = t["stage_cpu_s_per_viewpoint"]
+    assert {"setup", "fetch", "extract", "lift", "filter", "write", "other"} <= set(stages) and stages["fetch"] > 0
+    assert t["cpu_s_per_viewpoint"] == pytest.approx(sum(stages.values()), rel=1e-2)
 
 
 @pytest.mark.slow

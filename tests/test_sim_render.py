@@ -147,3 +147,23 @@ def test_ground_texture_is_kept_on_disk_and_mapped_by_the_next_process(tmp_path,
     assert loaded.ground_extent == pytest.approx(ext) and loaded.ground_ppm == ppm
     assert all(np.array_equal(a, b) for a, b in zip(loaded.ground_levels, fresh, strict=True))
     assert np.array_equal(loaded.render(cam).rgb, made.render(cam).rgb)
+
+
+def test_the_disk_keeps_the_four_most_recently_used_grounds(tmp_path, monkeypatch):
+    import os
+
+    import spotter.sim.render as render
+
+    monkeypatch.setenv("SPOTTER_CACHE_DIR", str(tmp_path))
+    cities = []
+    for seed in range(6):
+        city = box_city()
+        city.seed = seed
+        cities.append(city)
+        Renderer(city)
+        for k, meta in enumerate(sorted((tmp_path / "sim-ground").glob("*.json"), key=lambda p: p.stat().st_mtime)):
+            os.utime(meta, (1000.0 + k, 1000.0 + k))  # distinct use times, oldest first
+    kept = {p.stem for p in (tmp_path / "sim-ground").glob("*.json")}
+    keys = [render._roads_key(c.map, Renderer(c).origin, c.seed) for c in cities[2:]]
+    assert len(kept) == 4 and set(keys) == kept
+    assert len(list((tmp_path / "sim-ground").glob("*.npy"))) == 12

@@ -32,6 +32,7 @@ GroundLevels = tuple[list[np.ndarray], tuple[float, float, float, float], float]
 _GROUND_KEEP = 2  # ground pyramids kept per process: each is up to 4096x4096 RGBA plus two smaller levels
 _ground: OrderedDict[str, GroundLevels] = OrderedDict()
 _ground_lock = threading.Lock()
+_GROUND_DISK_KEEP = 4  # grounds kept on disk (each up to ~85 MB), the least recently used go first
 
 
 def _roads_key(mapdata: MapData, origin: np.ndarray, seed: int) -> str:
@@ -59,7 +60,8 @@ def _cached_levels(mapdata: MapData, origin: np.ndarray, seed: int, key: str) ->
 
     Every build worker and every build of a city renders the same ground: one process makes it, the others map
     the files (shared pages, no seconds of CPU each). The JSON holding extent and scale is written last, so its
-    presence means the levels are complete.
+    presence means the levels are complete; it is touched on each use, and beyond `_GROUND_DISK_KEEP` grounds
+    the least recently used are removed (a process that has mapped them keeps its mapping).
     """
     folder = ground_cache_dir()
     folder.mkdir(parents=True, exist_ok=True)
@@ -71,9 +73,32 @@ def _cached_levels(mapdata: MapData, origin: np.ndarray, seed: int, key: str) ->
                 with atomic_path(folder / f"{key}-{i}.npy") as tmp, open(tmp, "wb") as fh:
                     np.save(fh, level)
             atomic_write_json(meta, {"extent": list(ext), "ppm": ppm, "levels": len(levels)})
-    info = json.loads(meta.read_text())
-    levels = [np.load(folder / f"{key}-{i}.npy", mmap_mode="r") for i in range(info["levels"])]
+        meta.touch()
+        info = json.loads(meta.read_text())
+        levels = [np.load(folder / f"{key}-{i}.npy", mmap_mode="r") for i in range(info["levels"])]
+    _prune_grounds(folder, keep=key)
     return levels, tuple(info["extent"]), float(info["ppm"])
+
+
+def _prune_grounds(folder: Path, keep: str) -> None:
+    """Remove the least recently used grounds beyond `_GROUND_DISK_KEEP` (never `keep`), each under its lock."""
+    metas = sorted(folder.glob("*.json"), key=_mtime, reverse=True)
+    for meta in metas[_GROUND_DISK_KEEP:]:
+        key = meta.stem
+        if key == keep:
+            continue
+        with file_lock(folder / f"{key}.lock"):
+            meta.unlink(missing_ok=True)  # first: a half-removed ground is never taken for a complete one
+            for npy in folder.glob(f"{key}-*.npy"):
+                npy.unlink(missing_ok=True)
+
+
+def _mtime(path: Path) -> float:
+    """A file's modification time, 0 for one another process has just removed."""
+    try:
+        return path.stat().st_mtime
+    except FileNotFoundError:
+        return 0.0
 
 
 def ground_levels(mapdata: MapData, origin: np.ndarray, seed: int) -> GroundLevels:
