@@ -11,7 +11,7 @@ codebook the order is the plain cosine order.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
@@ -20,8 +20,14 @@ from spotter.localize.codebooks import QueryGlobal
 from spotter.localize.priors import angle_diff_deg
 from spotter.localize.tilestore import ViewIndex
 
-if TYPE_CHECKING:
-    from spotter.localize.globalindex import GlobalIndex
+
+class DescribedRows(Protocol):
+    """Rows with global descriptors and the codebook that described each: a ViewIndex, or the cold start's
+    GlobalIndex (spotter.localize.globalindex)."""
+
+    global_desc: np.ndarray
+    codebook: np.ndarray
+    codebook_ids: list[str]
 
 
 def spatial_mask(index: ViewIndex, centre: np.ndarray, radius_m: float) -> np.ndarray:
@@ -37,7 +43,7 @@ def heading_mask(index: ViewIndex, heading_deg: float | None, max_dev_deg: float
     return angle_diff_deg(index.heading, heading_deg) <= max_dev_deg
 
 
-def similarities(index: ViewIndex | GlobalIndex, rows: np.ndarray, query: QueryGlobal | np.ndarray) -> np.ndarray:
+def similarities(index: DescribedRows, rows: np.ndarray, query: QueryGlobal | np.ndarray) -> np.ndarray:
     """Cosine of each row's descriptor with the query described by that row's codebook (descriptors are
     L2-normalised); a plain vector `query` serves a single-codebook index only."""
     if not isinstance(query, QueryGlobal):
