@@ -42,6 +42,7 @@ EXPECTED_PAPER = {
         "max_camera_height_m": 0.0,
         "gate_on_filtered": True,
         "gate_filter_sigma": False,
+        "odometry_window_m": 0.0,
     },
 }
 
