@@ -12,7 +12,7 @@ from spotter.catalog.records import TileRecord
 from spotter.config import SpotterConfig
 from spotter.errors import InputError
 from spotter.imagery.base import ImageryProvider, Viewpoint
-from spotter.region import RegionSpec, load_map, make_region_provider, region_viewpoints
+from spotter.region import RegionSpec, load_map, make_region_provider, region_viewpoints, resolve_config
 
 
 @dataclass(frozen=True)
@@ -89,7 +89,14 @@ def region_config(entry: dict[str, Any], config_path: str | None) -> SpotterConf
     stored = SpotterConfig.from_dict(entry["config"])
     if not config_path:
         return stored
-    return SpotterConfig.load(config_path, {"tiles": {"size_m": stored.tiles.size_m}})
+    grid = {"tiles": {"size_m": stored.tiles.size_m}}
+    cfg = SpotterConfig.load(config_path, grid)
+    spec = RegionSpec.from_dict(entry["spec"])
+    if spec.has_map:
+        return cfg
+    from spotter.photomap import given_settings  # a photo folder alone: its no-map backends, as `spotter build`
+
+    return resolve_config(spec, cfg, given_settings(config_path, grid))
 
 
 def find_stale_tiles(

@@ -22,7 +22,7 @@ from spotter.flows.progress import BuildProgress, progress_listener
 from spotter.flows.refresh import refresh_stale
 from spotter.flows.runtime import catalog_from_env, dask_cluster, prefect_api, refresh_lock, scratch_dir
 from spotter.flows.throughput import build_throughput
-from spotter.region import RegionSpec, load_map, make_region_provider
+from spotter.region import RegionSpec, load_map, make_region_provider, resolve_config
 
 
 def run_build(
@@ -82,7 +82,7 @@ def build_on_dask(
     input fails the run in one line before any cluster starts.
     """
     region = region_from_params(spec)
-    cfg = SpotterConfig().override(config or {})
+    cfg = resolve_config(region, SpotterConfig().override(config or {}), config)
     catalog = catalog_from_env(catalog_dir)
     load_map(region, cfg)
     cat = Catalog.create(catalog)

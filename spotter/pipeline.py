@@ -234,12 +234,21 @@ def build_tile(
         "codebook_id": codebook.id if codebook is not None and run.global_desc.backend == "vlad" else "",
         "weights_sha256": weights_identity(run),
         "descriptor_dtype": run.features.descriptor_dtype,
+        **focal_attrs(views),
         "source": dict(source),
         "built_at": datetime.now(UTC).isoformat(timespec="seconds"),
         "counts": dict(counts),
         "failures": [{"viewpoint": f.viewpoint_id, "reason": f.reason, "detail": f.detail} for f in failures],
     }
     return TileBuildResult(tile, failures, counts, clock.seconds, clock.cpu)
+
+
+def focal_attrs(views: Sequence[LiftView]) -> dict[str, float]:
+    """The tile's pixel scale, `focal_px`: the median focal length in pixels (fx) of its crops, which the localizer
+    matches a query's to (XFeat is not scale invariant beyond about an octave); none for a tile with no crops."""
+    if not views:
+        return {}
+    return {"focal_px": round(float(np.median([v.crop.camera.K.fx for v in views])), 3)}
 
 
 def _assemble(

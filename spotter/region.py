@@ -36,9 +36,12 @@ class RegionSpec:
 
     @classmethod
     def make(cls, region: str | None, osm: str | None, bbox: str | None, imagery: str) -> RegionSpec:
-        """Validate CLI-style inputs into a spec (exactly one of region / osm; bbox as W,S,E,N)."""
+        """Validate CLI-style inputs into a spec (one of region / osm, or neither with a photo folder; bbox as
+        W,S,E,N). A folder of posed photos with neither is built with no map (`spotter.photomap`)."""
+        if region is None and osm is None and imagery.startswith("folder:"):
+            return cls.photo_folder(imagery, bbox)
         if (region is None) == (osm is None):
-            raise InputError("give exactly one of --region or --osm")
+            raise InputError("give exactly one of --region or --osm (or neither, with --imagery folder:PATH)")
         box = parse_bbox(bbox) if bbox else None
         if osm is not None:
             path = Path(osm).resolve()
@@ -55,6 +58,24 @@ class RegionSpec:
         if box is not None:
             raise InputError("--bbox applies to --osm and the built-in OSM regions, not a sim city folder")
         return cls(name=folder.resolve().name, region=str(folder.resolve()), bbox=box, imagery=imagery)
+
+    @classmethod
+    def photo_folder(cls, imagery: str, bbox: str | None = None) -> RegionSpec:
+        """The spec of a folder of posed photos built with no map: named after the folder, its path made absolute."""
+        path = imagery.partition(":")[2]
+        if not path:
+            raise InputError("imagery 'folder' needs a path: folder:PATH")
+        if bbox:
+            raise InputError("--bbox applies to --osm and the built-in regions; a photo folder alone takes every photo")
+        folder = Path(path).resolve()
+        if not folder.is_dir():
+            raise InputError(f"imagery folder not found: {path}")
+        return cls(name=folder.name, imagery=f"folder:{folder}")
+
+    @property
+    def has_map(self) -> bool:
+        """Whether the region has a map (an OSM file or a simulated city); a photo folder alone has none."""
+        return self.region is not None or self.osm is not None
 
     def to_dict(self) -> dict[str, Any]:
         """The spec as JSON-able values (bbox as a list)."""
@@ -77,7 +98,7 @@ def _city(spec_key: str):
     from spotter.sim.city import BUILTIN_LAYOUTS, SimCity, load_region
 
     spec = RegionSpec.from_dict(json.loads(spec_key))
-    if spec.osm is not None:
+    if spec.region is None:
         return None
     if spec.region in BUILTIN_LAYOUTS:
         return SimCity.build(spec.region, seed=0, bbox=spec.bbox, map_error="typical")
@@ -96,15 +117,37 @@ def _map(spec_key: str, network: str) -> MapData:
         from spotter.osm import load_osm
 
         return load_osm(spec.osm, network=network, bbox=spec.bbox)
+    if spec.region is None:
+        from spotter.photomap import photo_map
+
+        return photo_map(spec.imagery.partition(":")[2], spec.name)
     return _city(spec_key).mapped
 
 
 def load_map(spec: RegionSpec, cfg: SpotterConfig) -> MapData:
-    """The region's MapData (UTM) as mapped: a sim city's `mapped`, never its truth; cached per process."""
+    """The region's MapData (UTM) as mapped: a sim city's `mapped`, never its truth; cached per process.
+
+    A photo folder alone has no map: its MapData has no buildings and a street graph from the camera positions
+    (`spotter.photomap`); build it with `map_for_build`, which hands the pipeline None instead."""
     mapdata = _map(spec.key(), cfg.sampling.network)
-    if mapdata.roads.number_of_edges() == 0:
+    if spec.has_map and mapdata.roads.number_of_edges() == 0:
         raise InputError(f"region '{spec.name}' has no streets (empty region)")
     return mapdata
+
+
+def map_for_build(spec: RegionSpec, mapdata: MapData) -> MapData | None:
+    """What the tile build masks, ray-casts and filters against: the map, or None for a photo folder alone."""
+    return mapdata if spec.has_map else None
+
+
+def resolve_config(spec: RegionSpec, cfg: SpotterConfig, given: dict[str, Any] | None) -> SpotterConfig:
+    """The configuration a region is built with: `cfg`, or for a photo folder alone its no-map backends
+    (`spotter.photomap.no_map_config`: defaults swapped, explicit map-only settings refused in one line)."""
+    if spec.has_map:
+        return cfg
+    from spotter.photomap import no_map_config
+
+    return no_map_config(cfg, given or {})
 
 
 def make_region_provider(spec: RegionSpec, cfg: SpotterConfig, cache_dir: Path) -> ImageryProvider:

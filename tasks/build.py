@@ -25,7 +25,7 @@ from spotter.errors import InputError
 from spotter.eval.landmarks import error_histogram, tile_landmark_errors
 from spotter.geo import TileKey
 from spotter.imagery.base import Viewpoint
-from spotter.region import RegionSpec, load_city, load_map, make_region_provider
+from spotter.region import RegionSpec, load_city, load_map, make_region_provider, map_for_build
 
 
 def viewpoints_to_params(viewpoints: list[Viewpoint]) -> list[dict[str, Any]]:
@@ -81,7 +81,7 @@ def build_one_tile(
     }
     vps = [Viewpoint(**v) for v in viewpoints]
     stage_cpu = {"setup": time.process_time() - cpu_start}
-    result = build_tile(tile_id, vps, provider, mapdata, cfg, codebook, graph, source)
+    result = build_tile(tile_id, vps, provider, map_for_build(region, mapdata), cfg, codebook, graph, source)
     path = cat.staging_path(tile_id, uuid.uuid4().hex[:12])
     cpu = time.process_time()
     sha = write_tile(result.tile, path)

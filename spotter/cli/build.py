@@ -79,7 +79,9 @@ def build_region(
 
 def build(
     region: str = typer.Option(None, help="Built-in city (helsinki|eixample|oldtown) or a `sim city` folder."),
-    osm: Path = typer.Option(None, help="A local .osm or .osm.pbf file (instead of --region)."),
+    osm: Path = typer.Option(
+        None, help="A local .osm or .osm.pbf file (instead of --region; neither with --imagery folder:PATH: no map)."
+    ),
     bbox: str = typer.Option(None, help="Restrict to W,S,E,N in degrees."),
     imagery: str = typer.Option("sim", help="sim | gsv | mapillary | folder:PATH"),
     catalog: str = typer.Option(..., help="Catalog folder or object-store URL (s3://bucket/prefix, gs://, file://)."),
@@ -102,6 +104,11 @@ def build(
     if features is not None:
         overrides["features"] = {"backend": features}
     cfg = SpotterConfig.load(config, overrides, profile)
+    if not spec.has_map:  # a photo folder alone: no map masks or ray casting (one line if the config asks for them)
+        from spotter.photomap import given_settings
+        from spotter.region import resolve_config
+
+        cfg = resolve_config(spec, cfg, given_settings(str(config) if config else None, overrides))
     check_imagery(cfg, imagery, profile)
     if build_region(spec, catalog, cfg, workers, dask_address)["failed"]:
         raise typer.Exit(1)

@@ -22,6 +22,7 @@ from pyproj.exceptions import CRSError
 
 from spotter.camera import Camera, Intrinsics, Pose, heading_from_rotation
 from spotter.errors import InputError
+from spotter.fileio import sha256_bytes, sha256_file
 from spotter.geo import tile_id
 from spotter.imagery.base import Crop, FetchError, Viewpoint
 
@@ -61,9 +62,11 @@ class FolderProvider:
         model = _colmap_dir(self.path)
         if self.csv_path.is_file():
             self._photos = read_poses(self.csv_path)
+            self.pose_files = [self.csv_path]
         elif model is not None:
             self.csv_path = model / "images.txt"
             self._photos = read_colmap(model, self.path)
+            self.pose_files = [model / "cameras.txt", model / "images.txt", self.path / GEOREF]
         else:
             raise InputError(
                 f"{self.path}: no poses.csv (a posed-photo folder holds images/ and poses.csv, or a COLMAP text model)"
@@ -72,6 +75,12 @@ class FolderProvider:
 
     def __repr__(self) -> str:
         return f"FolderProvider({str(self.path)!r}, photos={len(self._photos)})"
+
+    def poses_sha256(self) -> str:
+        """The sha256 of the pose file(s) (poses.csv, or the COLMAP model and its georef.txt): the folder's
+        "map source" when it is built with no OSM file, so changed poses make its tiles stale."""
+        parts = [f"{p.name}:{sha256_file(p)}" for p in self.pose_files]
+        return sha256_bytes("\n".join(parts).encode())
 
     def photos(self) -> list[PosedPhoto]:
         """All photos in file order."""
