@@ -14,7 +14,9 @@ numbers as JSON.
 Each scene is rendered at every width of `--widths` (height 3/4 of it; textures at `--ppm` per 640 px), W for
 photos and held-back photos alike, or W/Q for a database of W-px photos and Q-px held-back ones.
 Usage: python benchmarks/bench_query_scale.py [--scenes eixample:0,helsinki:0] [--widths 1280,1920,480/1280]
-       [--fov 70] [--photos 21] [--ppm 48] [--no-street-view] [--out docs/bench/query-scale.json]
+       [--fov 70] [--photos 21] [--held-step 1] [--ppm 48] [--no-street-view] [--out docs/bench/query-scale.json]
+(`--scenes eixample:0 --widths 640 --photos 11 --held-step 2 --ppm 32 --no-street-view` is the scene of
+tests/test_folder_build_e2e.py: docs/bench/folder-build.json.)
 """
 
 from __future__ import annotations
@@ -74,7 +76,16 @@ def run_scene(city: SimCity, seed: int, width: int, held: int, args: argparse.Na
     folder = work / f"{city.layout}-{seed}-{width}-{held}"
     height, ppm = width * 3 // 4, args.ppm * max(width, held) / 640
     scene = write_photo_scene(
-        city, folder, width, height, args.fov, args.photos, seed=seed, held_width=held, held_step=1, ppm=ppm
+        city,
+        folder,
+        width,
+        height,
+        args.fov,
+        args.photos,
+        seed=seed,
+        held_width=held,
+        held_step=args.held_step,
+        ppm=ppm,
     )
     catalog = folder / "catalog"
     tic = time.perf_counter()
@@ -173,6 +184,7 @@ def main() -> None:
     ap.add_argument("--widths", default="1280,1920,480/1280", help="photo widths W (photos and queries) or W/Q")
     ap.add_argument("--fov", type=float, default=70.0)
     ap.add_argument("--photos", type=int, default=21)
+    ap.add_argument("--held-step", type=int, default=1, help="hold back a photo between every Nth pair")
     ap.add_argument("--ppm", type=float, default=48.0, help="facade texture pixels per metre for 640-px photos")
     ap.add_argument("--street-view", action=argparse.BooleanOptionalAction, default=True)
     ap.add_argument("--out", type=Path, default=Path("docs/bench/query-scale.json"))
@@ -187,7 +199,7 @@ def main() -> None:
                 scenes[f"{item}@{spec}"] = run_scene(city, int(seed), int(width), int(held or width), args, Path(tmp))
         street_view = run_street_view(Path(tmp)) if args.street_view else None
     command = " ".join(["python", "benchmarks/bench_query_scale.py", *sys.argv[1:]])
-    settings = {"fov_deg": args.fov, "photos": args.photos, "ppm_per_640px": args.ppm}
+    settings = {"fov_deg": args.fov, "photos": args.photos, "held_step": args.held_step, "ppm_per_640px": args.ppm}
     write_raw_report(args.out, command, {"settings": settings, "scenes": scenes, "street_view": street_view})
 
 

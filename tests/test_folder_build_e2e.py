@@ -5,8 +5,9 @@ The photos are rendered by the simulator (`spotter.sim.photos`: 11 hand-held 640
 every 2 m along an Eixample street, each turned and pitched a little; 5 more held back between them, 1 m nearer or
 farther from the facade and turned about 12°). From there on it is the path real photos take: the folder provider
 reads images/ and poses.csv, the build has no map (multiview lifting, no masks, no facade filter, a street graph
-from the camera centres), and the localizer reads the catalog. Measured on 2026-12-16: every held-back photo got a
-raw PnP position, 1.9-4.5 cm from the true camera centre (median 4.1 cm) with GPS, the same GPS-free.
+from the camera centres), and the localizer reads the catalog. Measured on this scene (docs/bench/folder-build.json,
+2026-12-16): every held-back photo got a raw PnP position with GPS, 1.9-4.5 cm from the true camera centre (median
+4.1 cm); GPS-free is held to the same bounds.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import pytest
 from spotter.catalog.folder import Catalog
 from spotter.tiles.store import read_tile
 
-MEDIAN_M, MAX_M = 0.08, 0.15  # measured: median 4.1 cm, worst 4.5 cm
+MEDIAN_M, MAX_M = 0.08, 0.15  # measured with GPS: median 4.1 cm, worst 4.5 cm
 
 
 @pytest.fixture(scope="module")
