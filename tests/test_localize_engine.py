@@ -34,12 +34,12 @@ def _unit(x: np.ndarray) -> np.ndarray:
 
 
 class World:
-    """Two facades along an east-west street (y = ±10 m), 300 m long, and the views that see them."""
+    """Two facades along an east-west street (y = ±10 m) from E0 - 20 to E0 + `x_end` m (`n` facade points), and
+    the views that see them."""
 
-    def __init__(self, seed: int = 0) -> None:
+    def __init__(self, seed: int = 0, n: int = 6000, x_end: float = 320.0) -> None:
         rng = np.random.default_rng(seed)
-        n = 6000
-        x = rng.uniform(-20, 320, n)
+        x = rng.uniform(-20, x_end, n)
         side = np.where(rng.random(n) < 0.5, 10.0, -10.0)
         self.X = np.stack([E0 + x, N0 + side, rng.uniform(0.5, 14, n)], axis=1)
         self.desc = _unit(rng.normal(size=(n, DIM)))

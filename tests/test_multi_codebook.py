@@ -14,7 +14,6 @@ from datetime import UTC, datetime
 import numpy as np
 import pytest
 
-from spotter.camera import Camera, Pose
 from spotter.catalog import tuf_repo
 from spotter.catalog.bundle import write_bundle
 from spotter.catalog.folder import Catalog, StagedTile
@@ -32,36 +31,20 @@ from spotter.tiles.devicestore import DeviceStoreSource
 from spotter.tiles.schema import TileData, TileGraph
 from spotter.tiles.store import write_tile
 from spotter.tiles.sync import sync_around
-from spotter.vision.features.base import Features
 from spotter.vision.globaldesc.vlad import VladCodebook
 from spotter.vision.matching import MutualNearestNeighbour
-from tests.test_localize_engine import DIM, EPSG, K, Replay, _unit
+from tests.test_localize_engine import DIM, EPSG, K, Replay, World
 
 E0, N0 = 431_020.0, 4_581_030.0  # street start in tile 1724 (250 m); tile 1725 starts at E0 + 230
 WEST, EAST = tile_id(EPSG, E0, N0, 250.0), tile_id(EPSG, E0 + 300, N0, 250.0)
 STATIONS = {WEST: np.arange(0.0, 226.0, 15.0), EAST: np.arange(240.0, 466.0, 15.0)}
 
 
-class Street:
-    """Facades at y = ±10 m along x in [-20, 620] m from E0, and the views that see them."""
+class Street(World):
+    """Facades at y = ±10 m along x in [-20, 620] m from E0 (both regions), and the views that see them."""
 
     def __init__(self, seed: int = 0) -> None:
-        rng = np.random.default_rng(seed)
-        n = 12000
-        x = rng.uniform(-20, 620, n)
-        side = np.where(rng.random(n) < 0.5, 10.0, -10.0)
-        self.X = np.stack([E0 + x, N0 + side, rng.uniform(0.5, 14, n)], axis=1)
-        self.desc = _unit(rng.normal(size=(n, DIM)))
-        self.rng = rng
-
-    def view(self, C, heading: float, noise_desc: float, noise_px: float, cap: int) -> tuple[Features, np.ndarray]:
-        cam = Camera(K, Pose.from_heading(np.asarray(C, float), heading, 0.0))
-        uv, z = cam.project(self.X)
-        vis = (z > 1) & (z < 60) & (uv[:, 0] >= 0) & (uv[:, 0] < K.width) & (uv[:, 1] >= 0) & (uv[:, 1] < K.height)
-        idx = np.flatnonzero(vis)[:cap]
-        xy = uv[idx] + self.rng.normal(0, noise_px, (len(idx), 2))
-        d = _unit(self.desc[idx] + self.rng.normal(0, noise_desc, (len(idx), DIM)))
-        return Features(xy.astype(np.float32), d, np.ones(len(idx), np.float32)), idx
+        super().__init__(seed, n=12000, x_end=620.0)
 
 
 def region_tile(street: Street, tid: str, clusters: int, seed: int) -> tuple[TileData, VladCodebook]:

@@ -41,10 +41,7 @@ def with_recorded_gps_noise(src: Path, dst: Path, sigma_m: float, seed: int) -> 
     frames.csv unchanged."""
     if sigma_m < 0:
         raise InputError(f"GPS sigma must be >= 0, got {sigma_m}")
-    with open(src / "frames.csv", newline="") as fh:
-        reader = csv.DictReader(fh)
-        header = list(reader.fieldnames or [])
-        rows = list(reader)
+    header, rows = _read_frames(src)
     if not all(c in header for c in GPS_COLUMNS):
         raise InputError(f"{src / 'frames.csv'}: the recorded-GPS ablation needs {', '.join(GPS_COLUMNS)} columns")
     fixed = [k for k, r in enumerate(rows) if all((r[c] or "").strip() for c in GPS_COLUMNS)]
@@ -62,6 +59,13 @@ def with_recorded_gps_noise(src: Path, dst: Path, sigma_m: float, seed: int) -> 
             cells = (f"{lat2[j]:.9f}", f"{lon2[j]:.9f}", f"{reported[j]:.2f}")
             rows[k].update(zip(GPS_COLUMNS, cells, strict=True))
     return _write_variant(src, dst, header, rows)
+
+
+def _read_frames(src: Path) -> tuple[list[str], list[dict[str, str]]]:
+    """SRC's frames.csv: its header and rows."""
+    with open(src / "frames.csv", newline="") as fh:
+        reader = csv.DictReader(fh)
+        return list(reader.fieldnames or []), list(reader)
 
 
 def _write_variant(src: Path, dst: Path, header: list[str], rows: list[dict[str, str]]) -> Path:
@@ -84,10 +88,7 @@ def with_gps_sigma(src: Path, dst: Path, sigma_m: float, seed: int, rate_hz: flo
     """Write DST: SRC's frames (linked) with GPS fixes regenerated = ground truth + N(0, σ²) per axis at `rate_hz`."""
     if sigma_m < 0:
         raise InputError(f"GPS sigma must be >= 0, got {sigma_m}")
-    with open(src / "frames.csv", newline="") as fh:
-        reader = csv.DictReader(fh)
-        header = list(reader.fieldnames or [])
-        rows = list(reader)
+    header, rows = _read_frames(src)
     truth = {g.frame: g for g in read_ground_truth(src / "gt.csv")}
     missing = [r["frame"] for r in rows if r["frame"].strip() not in truth]
     if missing:
