@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import pytest
@@ -347,12 +348,13 @@ def _flow_runs(api: str, deployment: str):
         return client.read_flow_runs(deployment_filter=DeploymentFilter(name=DeploymentFilterName(any_=[deployment])))
 
 
-def _trigger(api: str, name: str, parameters: dict | None = None):
+def _trigger(api: str, name: str, parameters: dict | None = None, scheduled_time: datetime | None = None):
+    """Create a run of deployment `name` (due now, or at `scheduled_time`) without waiting for it."""
     from prefect.deployments import run_deployment
     from prefect.settings import PREFECT_API_URL, temporary_settings
 
     with temporary_settings({PREFECT_API_URL: api}):
-        return run_deployment(name=name, parameters=parameters or {}, timeout=0)
+        return run_deployment(name=name, parameters=parameters or {}, scheduled_time=scheduled_time, timeout=0)
 
 
 def _wait(predicate, timeout: float, what: str, step: float = 1.0):
@@ -385,14 +387,18 @@ def test_served_schedule_overlapping_runs_and_stop(server, tiny, tmp_path):
     try:
         _wait(lambda: b"serving refresh-stale/serve-refresh" in (tmp_path / "serve.log").read_bytes(), 120, "serve")
 
+        # both runs are due at the same instant, so the runner picks them up in one poll whatever the time between
+        # the two calls (a run due at once could finish before the runner's next poll picked up the other)
+        due = datetime.now(UTC) + timedelta(seconds=15)
+
         def registered():
             try:
-                return _trigger(api, name)
+                return _trigger(api, name, scheduled_time=due)
             except Exception:  # noqa: BLE001 - not registered yet
                 return None
 
         first = _wait(registered, 60, "the served deployment")
-        second = _trigger(api, name)
+        second = _trigger(api, name, scheduled_time=due)
         ids = {first.id, second.id}
 
         def settled():
@@ -401,7 +407,7 @@ def test_served_schedule_overlapping_runs_and_stop(server, tiny, tmp_path):
 
         runs = _wait(settled, 300, "both runs to finish", step=2.0)
         states = [(r.state.type.value, r.state.message) for r in runs]
-        # both were picked up in one poll: one (or a scheduled run that was already going) held the slot
+        # both were picked up in one poll: one (or a cron run that was already going) held the slot
         assert "CANCELLED" in [t for t, _ in states] and not {"FAILED", "CRASHED"} & {t for t, _ in states}, states
         _wait(lambda: _builds_of(cat, top), 300, "the stale tile to be rebuilt", step=2.0)
         assert _builds_of(cat, top) == {old: 1}  # the stale tile once, whichever run rebuilt it
