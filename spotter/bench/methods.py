@@ -18,6 +18,7 @@ from spotter.bench import baselines
 from spotter.config import SpotterConfig
 from spotter.geo import Projector, utm_epsg_for
 from spotter.localize.engine import FrameResult
+from spotter.localize.memo import FrameMemo
 from spotter.localize.run import localize_sequence
 from spotter.localize.sequence import GroundTruthPose, Sequence, read_ground_truth, read_sequence
 from spotter.localize.start import DEFAULT, KIDNAPPED, Start, resolve_start
@@ -33,6 +34,7 @@ class RunInputs:
     db: Path
     cfg: SpotterConfig
     queries: Callable[[], baselines.QueryDescriptors]  # the sequence's query descriptors (computed once, cached)
+    memo: FrameMemo | None = None  # earlier runs' work on the same frames (a GPS-σ variant's), None: all fresh
 
     @cached_property
     def seq(self) -> Sequence:
@@ -68,15 +70,15 @@ class MethodSpec:
 
 
 def _spotter_gps(inp: RunInputs) -> list[FrameResult]:
-    return localize_sequence(inp.db, inp.seq_dir, "gps", inp.cfg)[0]
+    return localize_sequence(inp.db, inp.seq_dir, "gps", inp.cfg, memo=inp.memo)[0]
 
 
 def _spotter_free(inp: RunInputs) -> list[FrameResult]:
-    return localize_sequence(inp.db, inp.seq_dir, "free", inp.cfg, DEFAULT)[0]
+    return localize_sequence(inp.db, inp.seq_dir, "free", inp.cfg, DEFAULT, memo=inp.memo)[0]
 
 
 def _spotter_kidnapped(inp: RunInputs) -> list[FrameResult]:
-    return localize_sequence(inp.db, inp.seq_dir, "free", inp.cfg, Start(KIDNAPPED))[0]
+    return localize_sequence(inp.db, inp.seq_dir, "free", inp.cfg, Start(KIDNAPPED), memo=inp.memo)[0]
 
 
 def start_record(kind: str, gt_csvs: list[Path]) -> dict[str, Any]:

@@ -32,6 +32,7 @@ from spotter.bench.stamps import read_stamp, settings_key, stamp_path, write_sta
 from spotter.config import SpotterConfig
 from spotter.errors import InputError, NotBuiltError
 from spotter.eval.landmarks import error_histogram, filtered_share, summarise_histograms, tile_landmark_errors
+from spotter.localize.memo import FrameMemo
 from spotter.localize.output import write_all
 from spotter.localize.sequence import read_sequence
 from spotter.localize.tilestore import TileStore, open_source
@@ -305,6 +306,20 @@ def _queries(out: Path, db: Database, run: SequenceRun, cfg: SpotterConfig) -> C
     return load
 
 
+def variant_memo(memos: dict[tuple[str, str], FrameMemo], run: SequenceRun, db_key: str) -> FrameMemo | None:
+    """The memo a run shares with the other GPS-σ variants of its sequence on one database (the variants link the
+    native frames, so features, matches and poses repeat); None for the native sequence, whose runs are the timed,
+    fresh ones. `memos` keeps one sequence at a time (runs come sequence by sequence), to bound memory."""
+    if run.variant == NATIVE:
+        return None
+    key = (run.native_key, db_key)
+    if key not in memos:
+        for old in [k for k in memos if k[0] != run.native_key]:
+            del memos[old]
+        memos[key] = FrameMemo()
+    return memos[key]
+
+
 def _runs_on(method: MethodSpec, variant: str, coarse: str | None) -> bool:
     """Every method runs on the native sequence, GPS methods on every σ variant, a GPS-free method with a coarse
     start also on the main ablation's largest σ variant (`coarse`)."""
@@ -319,8 +334,10 @@ def run_method(
     cfg: SpotterConfig,
     queries: Callable[[], QueryDescriptors],
     log: Callable[[str], None],
+    memo: FrameMemo | None = None,
 ) -> Path:
-    """One method on one sequence variant: its trajectory CSV, reused when the stamp matches."""
+    """One method on one sequence variant: its trajectory CSV, reused when the stamp matches; with a `memo` (the
+    work of earlier runs on the same frames) the run is not timed."""
     root = state.root or profile_root(state.out, state.world, state.profile)
     csv = root / "runs" / slug(method.name) / run.set_name / run.seq_id / f"{run.variant}.csv"
     db_state = [db.key, db.built_at]  # a rebuilt or resumed database invalidates the runs against the old one
@@ -332,8 +349,11 @@ def run_method(
         return csv
     log(f"run {method.name} on {run.set_name}/{run.seq_id} ({run.variant})")
     csv.parent.mkdir(parents=True, exist_ok=True)
-    inputs = RunInputs(run.folder, run.folder / "gt.csv", db.path, cfg, queries)
+    inputs = RunInputs(run.folder, run.folder / "gt.csv", db.path, cfg, queries, memo)
     results = method.run(inputs)
+    if memo is not None:
+        for r in results:  # its frames cost what the run that filled the memo paid: not timed
+            r.ms = {}
     write_all(csv, results, inputs.whole_store.epsg)
     write_stamp(csv, key)
     _count(state, False)
@@ -406,13 +426,15 @@ def run_suite(
         runs = ensure_sequences(out, set_name, spec, cities[city][0], truth, sigmas, log, regenerated)
         state.sequences += runs
         coarse = noise_variant(max(sigmas)) if sigmas else None
+        memos: dict[tuple[str, str], FrameMemo] = {}
         for run in runs:
             for method in state.methods.values():
                 if not _runs_on(method, run.variant, coarse):
                     continue
                 db = dbs[(city, method.backend)]
                 cfg = city_config(suite["cities"][city], method.backend, profile, extra)
-                csv = run_method(state, method, db, run, cfg, _queries(root, db, run, cfg), log)
+                memo = variant_memo(memos, run, db.key)
+                csv = run_method(state, method, db, run, cfg, _queries(root, db, run, cfg), log, memo)
                 state.runs.setdefault((method.name, run.variant), []).append((csv, run.folder / "gt.csv"))
     state.wall_seconds = time.perf_counter() - tic
     return state

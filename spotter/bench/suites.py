@@ -128,7 +128,9 @@ SUITES: dict[str, dict[str, Any]] = {
                 "gps": GPS_POOR,
             },
         },
-        "backends": ["xfeat", "sift", "aliked"],
+        # not aliked: its extraction alone took 509 ms per 640x360 frame on two cores (docs/bench/profiles.json), about
+        # 30 min for the 3600 native frames before LightGlue matching, more than the rest of the suite together
+        "backends": ["xfeat", "sift"],
         "sigmas": SIGMAS,
         "workers": 2,
         "worlds": ["typical", "none", "poor"],

@@ -18,6 +18,7 @@ from the filter's last position with its σ (a window that widens as the time si
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -29,6 +30,7 @@ from spotter.errors import InputError
 from spotter.localize import retrieval, verify
 from spotter.localize.globalindex import GlobalIndex
 from spotter.localize.kalman import KalmanFilter2D, OdometryAligner, fallback_process_sigma, measurement_sigma
+from spotter.localize.memo import FrameMemo
 from spotter.localize.pose import PnpResult, solve_pnp, unique_correspondences
 from spotter.localize.priors import (
     AcquisitionPrior,
@@ -42,6 +44,7 @@ from spotter.localize.priors import (
 )
 from spotter.localize.streetgraph import StreetGraph
 from spotter.localize.tilestore import TileStore, ViewIndex
+from spotter.tiles.schema import TileData
 from spotter.vision.features.base import Features, LocalFeatureExtractor, Matcher
 from spotter.vision.globaldesc.base import GlobalDescriptor
 
@@ -122,6 +125,7 @@ class Localizer:
         mode: str,
         max_keypoints: int = 1024,
         start: AcquisitionPrior | None = None,
+        memo: FrameMemo | None = None,
     ) -> None:
         if mode not in MODES:
             raise InputError(f"mode must be one of {', '.join(MODES)}, got '{mode}'")
@@ -142,10 +146,13 @@ class Localizer:
         self._graph: tuple[tuple[str, ...], StreetGraph, np.ndarray] | None = None
         self.acquire = start if mode == "free" else None
         self.rejected: list[tuple[float, np.ndarray]] = []  # GPS-free: PnP positions the gate rejected in a row
+        self.memo = memo  # earlier runs' work on the same frames (spotter.localize.memo), None computes everything
+        self.frame = ""  # the frame being processed: the memo's key
 
     # ---- per frame -------------------------------------------------------------------------------------
     def process(self, fin: FrameInput) -> FrameResult:
         ms = {s: 0.0 for s in STAGES}
+        self.frame = fin.frame
         if self.t_prev is not None and fin.t < self.t_prev:
             return self._record(fin, "time_backwards", None, 0, None, ms, None)
         if fin.gps is not None:
@@ -229,6 +236,11 @@ class Localizer:
 
     # ---- stages ----------------------------------------------------------------------------------------
     def _features(self, image: np.ndarray | None) -> Features:
+        if self.memo is not None:
+            return self.memo.get(("features", self.frame), lambda: self._extract(image))
+        return self._extract(image)
+
+    def _extract(self, image: np.ndarray | None) -> Features:
         if image is None or image.size == 0 or int(image.max()) == int(image.min()):
             z = np.zeros((0, 2), np.float32)
             return Features(z, np.zeros((0, self.extractor.dim), np.float32), np.zeros(0, np.float32))
@@ -404,16 +416,35 @@ class Localizer:
             batch = slice(start, start + cfg.batch_size)
             for row, sim in zip(rows[batch], sims[batch], strict=True):
                 tile, v = index.tiles[index.tile[row]], int(index.local[row])
-                db = self.store.features(tile, v)
-                size = (int(tile.viewpoints["width"][v]), int(tile.viewpoints["height"][v]))
-                res = verify.verify(cfg, self.matcher, feats, qsize, db, size, int(row), float(sim))
+                res = self._verify(tile, v, feats, qsize, int(row), float(sim))
                 out.append(res)
                 strong += res.inliers >= cfg.early_stop_inliers
             if strong >= cfg.early_stop_candidates:
                 break
         return out
 
+    def _verify(
+        self, tile: TileData, v: int, feats: Features, qsize: tuple[int, int], row: int, sim: float
+    ) -> verify.Verified:
+        """Match one candidate viewpoint; a memo keeps the result per (frame, viewpoint), since only its row in this
+        frame's index and its similarity depend on the prior."""
+
+        def compute() -> verify.Verified:
+            size = (int(tile.viewpoints["width"][v]), int(tile.viewpoints["height"][v]))
+            return verify.verify(self.cfg, self.matcher, feats, qsize, self.store.features(tile, v), size, row, sim)
+
+        if self.memo is None:
+            return compute()
+        res = self.memo.get(("verify", self.frame, tile.tile_id, v), compute)
+        return dataclasses.replace(res, row=row, similarity=sim, score=0.0)
+
     def _solve(self, index: ViewIndex, feats: Features, pooled: list) -> PnpResult | None:
+        if self.memo is None:
+            return self._pose(index, feats, pooled)
+        key = tuple((index.tiles[index.tile[c.row]].tile_id, int(index.local[c.row])) for c in pooled)
+        return self.memo.get(("pose", self.frame, key), lambda: self._pose(index, feats, pooled))
+
+    def _pose(self, index: ViewIndex, feats: Features, pooled: list) -> PnpResult | None:
         q, xyz, conf = [], [], []
         for cand in pooled:
             tile = index.tiles[index.tile[cand.row]]

@@ -1,7 +1,7 @@
 """Trajectory files written by `spotter localize`: the DESIGN.md CSV (contract columns first), GeoJSON, TUM.
 
 Extra CSV columns after the contract ones carry what evaluation and debugging need: candidates tried, the GPS
-fix, and milliseconds per stage (FPS is computed from `ms_total`).
+fix, and milliseconds per stage (FPS is computed from `ms_total`; empty for a frame that was not timed).
 """
 
 from __future__ import annotations
@@ -66,8 +66,8 @@ def write_csv(path: Path, results: list[FrameResult], epsg: int) -> None:
                     r.candidates,
                     _fmt(glat, 8),
                     _fmt(glon, 8),
-                    *(f"{r.ms.get(s, 0.0):.2f}" for s in STAGES),
-                    f"{r.ms_total:.2f}",
+                    *(f"{r.ms.get(s, 0.0):.2f}" if r.ms else "" for s in STAGES),
+                    f"{r.ms_total:.2f}" if r.ms else "",
                 ]
             )
 

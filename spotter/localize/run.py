@@ -14,6 +14,7 @@ from spotter.errors import InputError
 from spotter.geo import Projector
 from spotter.localize.codebooks import PerTileVlad
 from spotter.localize.engine import FrameInput, FrameResult, Localizer
+from spotter.localize.memo import FrameMemo
 from spotter.localize.sequence import Sequence, read_sequence
 from spotter.localize.start import DEFAULT, Start, resolve_start
 from spotter.localize.tilestore import TileStore
@@ -35,10 +36,16 @@ def load_describer(store: TileStore, cfg: SpotterConfig) -> GlobalDescriptor | P
 
 
 def build_localizer(
-    store: TileStore, seq: Sequence, mode: str, cfg: SpotterConfig, start: str | Start = DEFAULT
+    store: TileStore,
+    seq: Sequence,
+    mode: str,
+    cfg: SpotterConfig,
+    start: str | Start = DEFAULT,
+    memo: FrameMemo | None = None,
 ) -> Localizer:
     """A Localizer with the feature backend recorded in the database's tiles, ranking each tile with its own codebook;
-    GPS-free it starts from `start` (by default the sequence's first GPS fix, see spotter.localize.start)."""
+    GPS-free it starts from `start` (by default the sequence's first GPS fix, see spotter.localize.start); `memo`
+    reuses earlier runs' work on the same frames (spotter.localize.memo)."""
     import dataclasses
 
     from spotter.vision.features import extractor_from_config
@@ -63,6 +70,7 @@ def build_localizer(
         mode,
         cfg.features.query_max_keypoints,
         prior,
+        memo,
     )
 
 
@@ -132,15 +140,17 @@ def localize_sequence(
     start: str | Start = DEFAULT,
     on_frame: Callable[[FrameResult], None] | None = None,
     trust: BundleTrust | None = None,
+    memo: FrameMemo | None = None,
 ) -> tuple[list[FrameResult], int]:
     """Run the localizer over every frame; returns the per-frame records and the database's EPSG (a bundle is
-    verified against `trust`; GPS-free starts from `start`, by default the first GPS fix)."""
+    verified against `trust`; GPS-free starts from `start`, by default the first GPS fix; `memo`: see
+    build_localizer)."""
     cfg = cfg or SpotterConfig()
     seq = read_sequence(sequence)
     if mode == "gps" and not seq.has_gps:
         raise InputError(f"{Path(sequence) / 'frames.csv'}: mode gps needs gps_lat/gps_lon/gps_sigma, none given")
     store = TileStore.open(db, cfg.localizer.tile_cache_size, trust)
-    loc = build_localizer(store, seq, mode, cfg, start)
+    loc = build_localizer(store, seq, mode, cfg, start, memo)
     results = []
     for fin in frame_inputs(seq, store.epsg, loc.K):
         res = loc.process(fin)
