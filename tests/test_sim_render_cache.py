@@ -1,0 +1,116 @@
+"""The renderer's speed-ups change no pixel: fingerprints of crops and query frames against the original code.
+
+`render_fingerprints` renders street-view crops (every level of detail, parked cars, several appearances) and a
+short query sequence (people, cars, shadows, blur, noise, JPEG) in two procedural cities, and hashes every output
+array. `RECORDED` holds the hashes the renderer gave before its texture caches and batching existed (commit
+568f288, recorded by `python tests/test_sim_render_cache.py`, which prints them): the simulator's images are the
+inputs of every benchmark, so they must stay bit-identical. OpenCV's and NumPy's kernels can round differently
+on another CPU or library version; `ENVIRONMENT` names the one the hashes come from, and the test says so when it
+runs elsewhere.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from spotter.sim.capture import StreetViewSim
+from spotter.sim.city import SimCity
+from spotter.sim.render import Renderer
+from spotter.sim.sequences import QueryCamera, write_sequences
+
+# (pano index, heading, pitch, fov, width, height): default-size crops, a wide one, a narrow zoom, a tilt
+CROPS = [
+    (0, 0.0, 0.0, 90.0, 640, 640),
+    (3, 90.0, 0.0, 90.0, 640, 640),
+    (17, 180.0, 10.0, 90.0, 640, 640),
+    (40, 270.0, 0.0, 90.0, 640, 640),
+    (61, 45.0, -5.0, 120.0, 320, 240),
+    (90, 135.0, 20.0, 30.0, 480, 320),
+]
+
+
+def _digest(*arrays: np.ndarray) -> str:
+    h = hashlib.sha256()
+    for a in arrays:
+        h.update(str((a.dtype, a.shape)).encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:16]
+
+
+def render_fingerprints() -> dict[str, str]:
+    """Hash of every render output for the fixed scenes (name -> 16 hex digits)."""
+    out: dict[str, str] = {}
+    for layout in ("eixample", "oldtown"):
+        city = SimCity.build(layout, seed=0, map_error="typical")
+        sim = StreetViewSim(city, seed=0, renderer=Renderer(city))
+        for i, (k, heading, pitch, fov, w, h) in enumerate(CROPS):
+            pano = sim.panos[k * 7 % len(sim.panos)]
+            r, _ = sim.render_crop(pano.pano_id, heading, pitch, fov, w, h)
+            out[f"{layout}/crop{i}"] = _digest(r.rgb, r.depth, r.instance, r.mask)
+        with tempfile.TemporaryDirectory() as tmp:
+            cam = QueryCamera(width=480, height=270, fps=2.0)
+            (folder,) = write_sequences(city, tmp, count=1, seconds=3.0, seed=5, camera=cam, renderer=sim.renderer)
+            for jpg in sorted((Path(folder) / "frames").glob("*.jpg")):
+                out[f"{layout}/seq/{jpg.stem}"] = _digest(cv2.imread(str(jpg)))
+    return out
+
+
+RECORDED: dict[str, str] = {
+    "eixample/crop0": "2b42c3d3e74018eb",
+    "eixample/crop1": "0224f2208f2131d6",
+    "eixample/crop2": "da4d65db77553714",
+    "eixample/crop3": "5ea9a34ba64b622f",
+    "eixample/crop4": "579a1da85e0cb37b",
+    "eixample/crop5": "defa6e35ba055f7a",
+    "eixample/seq/000000": "5e504200add4fa9f",
+    "eixample/seq/000001": "048894d65445251f",
+    "eixample/seq/000002": "0e0e9f95cc6610bf",
+    "eixample/seq/000003": "f5cdda255399298b",
+    "eixample/seq/000004": "210376a59669529d",
+    "eixample/seq/000005": "6917e45e1c67b225",
+    "oldtown/crop0": "88a5c7818875a300",
+    "oldtown/crop1": "c76dd4b46ddf0dc4",
+    "oldtown/crop2": "fd39e54ca9c32ad0",
+    "oldtown/crop3": "abf6ce5f515d2665",
+    "oldtown/crop4": "d9c0383985688221",
+    "oldtown/crop5": "6acfb11a29902a43",
+    "oldtown/seq/000000": "9929e633b9e6628d",
+    "oldtown/seq/000001": "ad61c2d59dc81ff5",
+    "oldtown/seq/000002": "ec1704261bb024c9",
+    "oldtown/seq/000003": "18915177dc789f17",
+    "oldtown/seq/000004": "e95d7339d976f09f",
+    "oldtown/seq/000005": "2c6bd435a9187806",
+}
+ENVIRONMENT = (
+    "numpy 2.4.6, opencv 5.1.0, SSE SSE2 SSE3 *SSE4.1 *SSE4.2 *AVX *FP16 *AVX2 *AVX_VNNI *AVX512-SKX *AVX512-CLX"
+)
+
+
+def environment() -> str:
+    """The library versions and CPU features the hashes depend on."""
+    return f"numpy {np.__version__}, opencv {cv2.__version__}, {cv2.getCPUFeaturesLine()}"
+
+
+@pytest.fixture(scope="module")
+def fingerprints() -> dict[str, str]:
+    return render_fingerprints()
+
+
+def test_renders_are_bit_identical_to_the_original_renderer(fingerprints):
+    if environment() != ENVIRONMENT:
+        pytest.xfail(f"hashes were recorded with {ENVIRONMENT}, this is {environment()}")
+    assert fingerprints == RECORDED
+
+
+if __name__ == "__main__":
+    print(f"ENVIRONMENT = {environment()!r}")
+    print("RECORDED = {")
+    for name, digest in render_fingerprints().items():
+        print(f'    "{name}": "{digest}",')
+    print("}")
