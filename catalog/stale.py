@@ -12,6 +12,7 @@ from spotter.catalog.records import TileRecord
 from spotter.config import SpotterConfig
 from spotter.errors import InputError
 from spotter.imagery.base import ImageryProvider, Viewpoint
+from spotter.profiles import PROFILE_DEFAULT, check_imagery
 from spotter.region import RegionSpec, load_map, make_region_provider, region_viewpoints, resolve_config
 
 
@@ -84,14 +85,16 @@ def stale_by_region(stale: list[StaleTile], regions: dict[str, Any]) -> dict[str
     return {name: sorted(ids) for name, ids in sorted(out.items())}
 
 
-def region_config(entry: dict[str, Any], config_path: str | None) -> SpotterConfig:
-    """The config a region should be built with: its stored snapshot, or `config_path` on the region's grid."""
+def region_config(entry: dict[str, Any], config_path: str | None, profile: str | None = None) -> SpotterConfig:
+    """The config a region should be built with: its stored snapshot; with `config_path` or `profile`, the named
+    profile (default: `default`) and then the YAML file, on the region's grid (as `spotter build` would)."""
     stored = SpotterConfig.from_dict(entry["config"])
-    if not config_path:
+    if not config_path and profile is None:
         return stored
     grid = {"tiles": {"size_m": stored.tiles.size_m}}
-    cfg = SpotterConfig.load(config_path, grid)
+    cfg = SpotterConfig.load(config_path, grid, profile or PROFILE_DEFAULT)
     spec = RegionSpec.from_dict(entry["spec"])
+    check_imagery(cfg, spec.imagery, profile or PROFILE_DEFAULT)
     if spec.has_map:
         return cfg
     from spotter.photomap import given_settings  # a photo folder alone: its no-map backends, as `spotter build`
@@ -104,12 +107,13 @@ def find_stale_tiles(
     max_age_days: float | None = None,
     config_path: str | None = None,
     newer_imagery: dict[str, str] | None = None,
+    profile: str | None = None,
 ) -> list[StaleTile]:
-    """Stale tiles of every region in the catalog, with their reasons."""
+    """Stale tiles of every region in the catalog, with their reasons (the expected settings: `region_config`)."""
     cat = Catalog.open(catalog_dir)
     expected = {}
     for name, entry in cat.info()["regions"].items():
-        cfg = region_config(entry, config_path)
+        cfg = region_config(entry, config_path, profile)
         osm_sha = load_map(RegionSpec.from_dict(entry["spec"]), cfg).source.sha256
         same = cfg.hash() == entry["config_hash"] and osm_sha == entry["osm"]["sha256"]
         expected[name] = RegionExpectation(cfg.hash(), entry["codebook_id"] if same else None, osm_sha)
@@ -132,7 +136,9 @@ def ask_provider(
     return out
 
 
-def provider_newer_imagery(catalog_dir: str, config_path: str | None = None) -> dict[str, str]:
+def provider_newer_imagery(
+    catalog_dir: str, config_path: str | None = None, profile: str | None = None
+) -> dict[str, str]:
     """Ask each region's imagery provider, tile by tile, whether it has newer imagery (see `ask_provider`).
 
     Cheap and rate-limited: Mapillary answers with one capture-time-filtered search per tile, Street View with
@@ -143,7 +149,7 @@ def provider_newer_imagery(catalog_dir: str, config_path: str | None = None) -> 
     out: dict[str, str] = {}
     for name, entry in cat.info()["regions"].items():
         spec = RegionSpec.from_dict(entry["spec"])
-        cfg = region_config(entry, config_path)
+        cfg = region_config(entry, config_path, profile)
         mine = [r for r in records if r.region == name]
         if not mine:
             continue

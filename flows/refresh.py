@@ -42,6 +42,7 @@ def refresh_stale(
     dask_address: str | None = None,
     workers: int = 2,
     ask_imagery: bool = False,
+    profile: str | None = None,
 ) -> dict[str, Any]:
     """Rebuild exactly the stale tiles, region by region; returns {stale: {tile: reasons}, builds: [...]}.
 
@@ -53,6 +54,7 @@ def refresh_stale(
     cluster is closed first and then the staging files this run wrote and did not publish are removed.
     `ask_imagery` asks each region's imagery provider which tiles have newer imagery (a scheduled refresh's
     way to follow new captures; `spotter refresh --ask-imagery` asks before any server starts instead).
+    `profile` (with or without `config_path`) rebuilds with that named configuration; neither: each region's stored one.
     """
     logger = get_run_logger()
     cat = Catalog.open(catalog_from_env(catalog_dir))
@@ -60,8 +62,8 @@ def refresh_stale(
     try:
         with refresh_lock(cat.root):
             if ask_imagery:  # the provider's answer, with any dates the caller gave on top
-                newer_imagery = {**provider_newer_imagery(cat.location, config_path), **(newer_imagery or {})}
-            stale = find_stale_tiles(cat.location, max_age_days, config_path, newer_imagery)
+                newer_imagery = {**provider_newer_imagery(cat.location, config_path, profile), **(newer_imagery or {})}
+            stale = find_stale_tiles(cat.location, max_age_days, config_path, newer_imagery, profile)
             logger.info("%d stale tiles", len(stale))
             builds: list[dict[str, Any]] = []
             if not stale:
@@ -74,7 +76,7 @@ def refresh_stale(
                     runner = task_runner(cluster.address, workers)
                     for name, only in by_region.items():
                         entry = regions[name]
-                        cfg = region_config(entry, config_path)
+                        cfg = region_config(entry, config_path, profile)
                         flow_ = build_region.with_options(task_runner=runner)
                         builds.append(flow_(entry["spec"], cat.location, cfg.to_dict(), only))
             finally:

@@ -101,8 +101,9 @@ def run_refresh(
     newer_imagery: dict[str, str] | None = None,
     on_start: Callable[[str, str], None] | None = None,
     on_progress: Callable[[BuildProgress], None] | None = None,
+    profile: str | None = None,
 ) -> dict[str, Any]:
-    """Rebuild the stale tiles of `catalog_dir` (see flows.refresh).
+    """Rebuild the stale tiles of `catalog_dir` (see flows.refresh; `profile`: see its `refresh_stale`).
 
     Staleness is checked from the catalog first: with nothing stale the answer comes without starting a
     Prefect server or a Dask cluster; a catalog another refresh holds is refused before either starts.
@@ -110,11 +111,13 @@ def run_refresh(
     cat = Catalog.open(catalog_dir)
     config = str(config_path) if config_path else None
     with refresh_lock(cat.root):  # refused here, in one line, when another refresh runs; released below
-        stale = find_stale_tiles(cat.location, max_age_days, config, newer_imagery)
+        stale = find_stale_tiles(cat.location, max_age_days, config, newer_imagery, profile)
     if not stale:
         return {"stale": {}, "builds": []}
     with prefect_api() as api, dask_cluster(workers, dask_address, scratch_dir(cat.root)) as cluster:
         if on_start:
             on_start(api.ui_url, cluster.dashboard)
         with progress_listener(on_progress or (lambda p: None)):
-            return refresh_stale(cat.location, max_age_days, config, newer_imagery, cluster.address, workers)
+            return refresh_stale(
+                cat.location, max_age_days, config, newer_imagery, cluster.address, workers, profile=profile
+            )

@@ -231,6 +231,43 @@ def test_stale_after_a_region_config_change(built, tmp_path, run_cli):
 
 
 @pytest.mark.slow
+def test_stale_under_another_profile(built, tmp_path):
+    from spotter.catalog.stale import find_stale_tiles
+
+    root = tmp_path / "cat"
+    shutil.copytree(built[0], root)
+    cat = Catalog.open(root)
+    grid = {"tiles": {"size_m": small_config().tiles.size_m}}
+    paper = SpotterConfig.load(None, grid, "paper").hash()
+    stale = find_stale_tiles(str(root), profile="paper")
+    assert sorted(s.tile_id for s in stale) == sorted(r.tile_id for r in cat.records())
+    assert stale[0].reasons == [f"config {small_config().hash()} != {paper}"]
+    assert find_stale_tiles(str(root)) == []  # without a profile each region keeps the settings it was built with
+
+
+def test_refresh_profile_settings_and_refusals(tmp_path, run_cli):
+    from spotter.catalog.stale import region_config
+
+    stored = SpotterConfig().override({"tiles": {"size_m": 500.0}})
+    entry = {"config": stored.to_dict(), "spec": RegionSpec(name="x", region="eixample").to_dict()}
+    assert region_config(entry, None) == stored
+    paper = region_config(entry, None, "paper")
+    assert paper == SpotterConfig.load(None, {"tiles": {"size_m": 500.0}}, "paper")
+    assert paper.features.db_max_keypoints == 10_000 and paper.tiles.size_m == 500.0
+    (tmp_path / "more.yaml").write_text("features:\n  db_max_keypoints: 4000\n")
+    on_top = region_config(entry, str(tmp_path / "more.yaml"), "paper")
+    assert on_top.features.db_max_keypoints == 4000 and on_top.localizer == paper.localizer
+    street_view = {**entry, "spec": RegionSpec(name="x", region="eixample", imagery="gsv").to_dict()}
+    with pytest.raises(
+        InputError, match=r"^lift.mask 'sim' and lift.depth 'sim' need --imagery sim, got 'gsv' \(profile 'paper'"
+    ):
+        region_config(street_view, None, "paper")
+    (tmp_path / "cat").mkdir()
+    res = run_cli("refresh", "--catalog", tmp_path / "cat", "--profile", "nosuch")
+    assert (res.code, res.err) == (2, "spotter: error: unknown profile 'nosuch' (choose from default, paper)\n")
+
+
+@pytest.mark.slow
 def test_bundle_cli_radius_and_delta_load_in_bundlesource(built, tmp_path, run_cli):
     from spotter.catalog.tuf_repo import is_initialised
     from spotter.tiles.bundle import BundleSource, BundleTrust

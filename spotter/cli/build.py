@@ -11,7 +11,7 @@ import typer
 
 from spotter.config import SpotterConfig
 from spotter.errors import InputError
-from spotter.profiles import PROFILE_DEFAULT, PROFILE_HELP, check_imagery
+from spotter.profiles import PROFILE_DEFAULT, PROFILE_HELP, check_imagery, profile_overrides
 
 if TYPE_CHECKING:
     from spotter.region import RegionSpec
@@ -123,21 +123,28 @@ def refresh(
     ask_imagery: bool = typer.Option(
         False, "--ask-imagery", help="Ask the imagery provider (gsv, mapillary) which tiles have newer imagery."
     ),
+    profile: str = typer.Option(
+        None,
+        help="Rebuild with this named configuration (default | paper, then --config on top); without it and without "
+        "--config each region keeps the configuration it was built with.",
+    ),
 ) -> None:
     """Rebuild only the stale tiles of a catalog."""
     from spotter.catalog.folder import Catalog
     from spotter.catalog.stale import find_stale_tiles, provider_newer_imagery
     from spotter.flows.runtime import refresh_lock
 
-    cat = Catalog.open(catalog)  # a missing catalog is a usage error before any server starts
+    if profile is not None:
+        profile_overrides(profile)  # an unknown profile is a usage error before any server starts
+    cat = Catalog.open(catalog)  # so is a missing catalog
     if config is not None:
-        SpotterConfig.from_yaml(config)  # so is bad YAML
+        SpotterConfig.from_yaml(config)  # and bad YAML
     if dask_address is None and workers < 1:
         raise InputError(f"--workers must be at least 1, got {workers}")
     config_path = str(config) if config else None
     with refresh_lock(cat.root):  # nothing stale: answered from the catalog, without importing Prefect
-        newer = provider_newer_imagery(cat.location, config_path) if ask_imagery else None
-        nothing_stale = not find_stale_tiles(cat.location, max_age, config_path, newer)
+        newer = provider_newer_imagery(cat.location, config_path, profile) if ask_imagery else None
+        nothing_stale = not find_stale_tiles(cat.location, max_age, config_path, newer, profile)
     if nothing_stale:
         print_summary({"stale": {}, "builds": []})
         return
@@ -145,7 +152,15 @@ def refresh(
 
     with _live_progress() as (on_start, on_progress):
         summary = run_refresh(
-            catalog, max_age, config, workers, dask_address, newer, on_start=on_start, on_progress=on_progress
+            catalog,
+            max_age,
+            config,
+            workers,
+            dask_address,
+            newer,
+            on_start=on_start,
+            on_progress=on_progress,
+            profile=profile,
         )
     print_summary(summary)
     if any(b["failed"] for b in summary["builds"]):
