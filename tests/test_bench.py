@@ -238,8 +238,11 @@ def test_smoke_suite_end_to_end_and_reused(run_cli, tmp_path):
         "profile",
         "machine",
         "methods",
+        "per_set",
+        "per_sequence",
         "gps_ablation",
         "gps_ablation_regenerated",
+        "gps_ablation_per_set",
         "database",
         "paper_profile",
     }
@@ -279,9 +282,24 @@ def test_smoke_suite_end_to_end_and_reused(run_cli, tmp_path):
         for s in per.values():
             _check_scores(s)
     assert data["gps_ablation"]["0"]["GPS only"]["ape_mean"] < data["gps_ablation"]["30"]["GPS only"]["ape_mean"]
+    # the σ variants reuse the native frames' work through a frame memo, so they are not timed
+    assert data["gps_ablation"]["30"]["SpotterGPS"]["fps"] is None and coarse["fps"] is None
+    # one set of one sequence: per set and per sequence are the pooled scores
+    assert set(data["per_set"]) == {"helsinki-tiny"} and set(data["per_sequence"]) == {"helsinki-tiny/seq_000"}
+    assert data["per_set"]["helsinki-tiny"] == data["per_sequence"]["helsinki-tiny/seq_000"]
+    assert data["per_set"]["helsinki-tiny"] == data["methods"]
+    assert data["gps_ablation_per_set"]["30"]["helsinki-tiny"]["SpotterGPS"] == data["gps_ablation"]["30"]["SpotterGPS"]
     # the paper profile beside them: its own database, every method, the same keys
     paper = data["paper_profile"]
-    assert set(paper) == {"methods", "gps_ablation", "gps_ablation_regenerated", "database"}
+    assert set(paper) == {
+        "methods",
+        "per_set",
+        "per_sequence",
+        "gps_ablation",
+        "gps_ablation_regenerated",
+        "gps_ablation_per_set",
+        "database",
+    }
     assert set(paper["methods"]) == set(data["methods"])
     assert paper["gps_ablation"] == {} and paper["gps_ablation_regenerated"] == {}  # smoke: native sequences only
     for s in paper["methods"].values():
@@ -302,6 +320,7 @@ def test_smoke_suite_end_to_end_and_reused(run_cli, tmp_path):
     assert "Table III" in md and "Table IV" in md and "first GPS fix" in md and "× reference" in md
     assert "own recorded GPS" in md and "Table IV-b — GPS regenerated from the ground truth" in md
     assert "# Profile `paper`" in md and "Table III — overall accuracy and speed, profile paper" in md
+    assert "### Table III per sequence set (layout): mean APE (m) / R@5 m (%) / R@10 m (%)" in md
 
     catalog = out / "worlds" / "typical" / "db" / "helsinki-tiny-xfeat"
     before = (json.loads((catalog / "catalog.json").read_text())["version"], (catalog / "catalog.parquet").read_bytes())
@@ -342,6 +361,43 @@ def test_pooled_scores_give_time_per_frame_and_per_stage_from_the_trajectory(tmp
     assert s["ms_per_frame"] == pytest.approx(28.0) and s["fps"] == pytest.approx(1000 / 28.0)
     assert s["ms_per_stage"] == pytest.approx(dict.fromkeys(STAGES, 2.0) | {"features": 20.0})
     assert s["ape_mean"] == pytest.approx(2.5, abs=1e-3) and s["r3"] == 0.5 and s["r5"] == 1.0
+
+
+def test_scores_per_set_and_per_sequence_pool_the_frames_of_each(tmp_path):
+    from spotter.bench.methods import MethodSpec
+    from spotter.bench.runner import NATIVE, BenchState, scores_by
+    from spotter.localize.engine import FrameResult
+    from spotter.localize.output import write_csv
+
+    proj = Projector(32631)
+    e0, n0 = 430_000.0, 4_590_000.0
+    lat, lon = proj.to_latlon(e0, n0)
+    runs = []
+    # errors (m) per frame: set a has two sequences (1, 2) and (4, 12), set b one (7, 20)
+    for set_name, seq, errors in (
+        ("a", "seq_000", (1.0, 2.0)),
+        ("a", "seq_001", (4.0, 12.0)),
+        ("b", "seq_000", (7.0, 20.0)),
+    ):
+        folder = tmp_path / "runs" / "spottergps" / set_name / seq
+        folder.mkdir(parents=True)
+        rows = [FrameResult(str(k), 0.2 * k, e0 + d, n0, 0.0, "localized") for k, d in enumerate(errors)]
+        write_csv(folder / f"{NATIVE}.csv", rows, 32631)
+        (folder / "gt.csv").write_text(f"frame,t,lat,lon\n0,0.0,{lat},{lon}\n1,0.2,{lat},{lon}\n")
+        runs.append((folder / f"{NATIVE}.csv", folder / "gt.csv"))
+    state = BenchState("t", {}, tmp_path, {})
+    state.methods = {"SpotterGPS": MethodSpec("SpotterGPS", lambda inp: [], "xfeat", True, "")}
+    state.runs = {("SpotterGPS", NATIVE): runs}
+    per_set = scores_by(state, NATIVE, "set")
+    assert set(per_set) == {"a", "b"}
+    a, b = per_set["a"]["SpotterGPS"], per_set["b"]["SpotterGPS"]
+    assert a["ape_mean"] == pytest.approx(19.0 / 4, abs=1e-3) and a["r5"] == 0.75 and a["r10"] == 0.75
+    assert b["ape_mean"] == pytest.approx(13.5, abs=1e-3) and b["r5"] == 0.0 and b["r10"] == 0.5
+    per_seq = scores_by(state, NATIVE, "sequence")
+    assert set(per_seq) == {"a/seq_000", "a/seq_001", "b/seq_000"}
+    assert per_seq["a/seq_001"]["SpotterGPS"]["ape_mean"] == pytest.approx(8.0, abs=1e-3)
+    with pytest.raises(ValueError, match="level must be 'set' or 'sequence', got 'city'"):
+        scores_by(state, NATIVE, "city")
 
 
 def test_the_reference_extraction_is_timed_on_this_machine():

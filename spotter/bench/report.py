@@ -74,6 +74,7 @@ def _tables(data: dict[str, Any], machine: dict[str, Any], suffix: str = "") -> 
     ]
     lines += [f"| {name} {_score_cells(s)}" for name, s in data["methods"].items()]
     lines += _speed_lines(data, machine)
+    lines += _place_lines(data, suffix)
     for title, key in ((NOISE_TITLE, "gps_ablation"), (REGENERATED_TITLE, "gps_ablation_regenerated")):
         if not data.get(key):
             continue
@@ -81,6 +82,32 @@ def _tables(data: dict[str, Any], machine: dict[str, Any], suffix: str = "") -> 
         lines += [f"| σ (m) | Method {SCORE_HEAD}", f"|---:|---{SCORE_RULE}"]
         for sigma, per_method in data[key].items():
             lines += [f"| {sigma} | {name} {_score_cells(s)}" for name, s in per_method.items()]
+    return lines
+
+
+def _place_lines(data: dict[str, Any], suffix: str = "") -> list[str]:
+    """Mean APE / R@5 m / R@10 m of every method per sequence set (layout) and per sequence, native GPS."""
+    lines: list[str] = []
+    for key, title in (("per_set", "per sequence set (layout)"), ("per_sequence", "per sequence")):
+        groups = data.get(key) or {}
+        names = list(dict.fromkeys(n for per in groups.values() for n in per))
+        if not names:
+            continue
+        lines += [
+            "",
+            f"### Table III {title}{suffix}: mean APE (m) / R@5 m (%) / R@10 m (%)",
+            "",
+            f"| {'Set' if key == 'per_set' else 'Sequence'} | {' | '.join(names)} |",
+            "|---" * (len(names) + 1) + "|",
+        ]
+        for group, per in groups.items():
+            cells = [
+                f"{_num(s['ape_mean'])} / {_num(100.0 * s['r5'], 1)} / {_num(100.0 * s['r10'], 1)}"
+                if (s := per.get(n)) is not None
+                else "–"
+                for n in names
+            ]
+            lines.append(f"| {group} | {' | '.join(cells)} |")
     return lines
 
 
@@ -209,7 +236,8 @@ def _world_lines(data: dict[str, Any]) -> list[str]:
     ]
     if not data.get("worlds"):
         return lines
-    rows = {data["world"]: {"methods": data["methods"], "database": data["database"]}, **data["worlds"]}
+    main = {"methods": data["methods"], "per_set": data.get("per_set"), "database": data["database"]}
+    rows = {data["world"]: main, **data["worlds"]}
     lines += [
         "## Worlds",
         "",
@@ -226,6 +254,21 @@ def _world_lines(data: dict[str, Any]) -> list[str]:
                 f"| {world} | {name} | {_num(s['ape_mean'])} | {_num(100.0 * s['r5'], 1)} | "
                 f"{_num(100.0 * s['with_estimate'], 1)} | {_num(err.get('median'))} / {_num(err.get('p90'))} |"
             )
+    if not any(r.get("per_set") for r in rows.values()):
+        return lines + [""]
+    lines += [
+        "",
+        "Per sequence set (layout): SpotterGPS mean APE (m) / R@5 m (%), Spotter (GPS-free) mean APE (m) / R@10 m (%)",
+        "",
+        "| World | Set | SpotterGPS | Spotter |",
+        "|---|---|---|---|",
+    ]
+    for world, r in rows.items():
+        for group, per in (r.get("per_set") or {}).items():
+            gps, free = per.get("SpotterGPS"), per.get("Spotter")
+            gps_cell = f"{_num(gps['ape_mean'])} / {_num(100.0 * gps['r5'], 1)}" if gps else "–"
+            free_cell = f"{_num(free['ape_mean'])} / {_num(100.0 * free['r10'], 1)}" if free else "–"
+            lines.append(f"| {world} | {group} | {gps_cell} | {free_cell} |")
     return lines + [""]
 
 

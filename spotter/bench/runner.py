@@ -518,6 +518,26 @@ def method_scores(state: BenchState, variant: str) -> dict[str, Any]:
     return out
 
 
+def run_place(csv: Path) -> tuple[str, str]:
+    """The sequence set (one layout) and sequence id of a run's trajectory CSV, from its path
+    (runs/<method>/<set>/<seq>/<variant>.csv)."""
+    return csv.parent.parent.name, csv.parent.name
+
+
+def scores_by(state: BenchState, variant: str, level: str) -> dict[str, dict[str, Any]]:
+    """Scores of every method run on `variant`, pooled per sequence set (`level` 'set': one layout each) or per
+    sequence ('sequence': '<set>/<seq>'), so a target stated per layout or per sequence can be read off."""
+    if level not in ("set", "sequence"):
+        raise ValueError(f"level must be 'set' or 'sequence', got '{level}'")
+    groups: dict[str, dict[str, list[tuple[Path, Path]]]] = {}
+    for name in state.methods:
+        for csv, gt in state.runs.get((name, variant), []):
+            set_name, seq_id = run_place(csv)
+            group = set_name if level == "set" else f"{set_name}/{seq_id}"
+            groups.setdefault(group, {}).setdefault(name, []).append((csv, gt))
+    return {g: {name: pooled_scores(runs) for name, runs in per.items()} for g, per in groups.items()}
+
+
 def ablations(state: BenchState) -> dict[str, Any]:
     """The two GPS-σ tables: `gps_ablation`, noise added to each sequence's own recorded GPS (the paper's protocol;
     its largest σ also holds GPS-free Spotter started from that variant's first fix), and
@@ -542,19 +562,27 @@ def results(state: BenchState) -> dict[str, Any]:
 
 
 def profile_results(state: BenchState) -> dict[str, Any]:
-    """One profile's tables: pooled scores per method, the two GPS-σ tables and its main database's record
-    (results.json's own, and `paper_profile` beside them)."""
+    """One profile's tables: pooled scores per method (and per sequence set and per sequence), the two GPS-σ tables
+    (the paper's also per set) and its main database's record (results.json's own, and `paper_profile` beside
+    them)."""
     main_backend = next(iter(state.methods.values())).backend
+    sigmas, _ = suite_sigmas(state.suite, state.profile)
     return {
         "methods": method_scores(state, NATIVE),
+        "per_set": scores_by(state, NATIVE, "set"),
+        "per_sequence": scores_by(state, NATIVE, "sequence"),
         **ablations(state),
+        "gps_ablation_per_set": {f"{s:g}": scores_by(state, noise_variant(s), "set") for s in sigmas},
         "database": database_summary([d for d in state.databases if d.backend == main_backend], state.cities),
     }
 
 
 def side_results(state: BenchState) -> dict[str, Any]:
-    """results.json `worlds.<world>` of a side world: pooled scores per method and its database record."""
+    """results.json `worlds.<world>` of a side world: pooled scores per method (also per set and per sequence) and its
+    database record."""
     return {
         "methods": method_scores(state, NATIVE),
+        "per_set": scores_by(state, NATIVE, "set"),
+        "per_sequence": scores_by(state, NATIVE, "sequence"),
         "database": database_summary(state.databases, state.cities),
     }
