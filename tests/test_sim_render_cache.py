@@ -12,13 +12,16 @@ runs elsewhere.
 from __future__ import annotations
 
 import hashlib
+import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+from spotter.sim import facadecache
 from spotter.sim.capture import StreetViewSim
 from spotter.sim.city import SimCity
 from spotter.sim.render import Renderer
@@ -43,8 +46,9 @@ def _digest(*arrays: np.ndarray) -> str:
     return h.hexdigest()[:16]
 
 
-def render_fingerprints() -> dict[str, str]:
-    """Hash of every render output for the fixed scenes (name -> 16 hex digits)."""
+def render_fingerprints(stats: dict[str, int] | None = None) -> dict[str, str]:
+    """Hash of every render output for the fixed scenes (name -> 16 hex digits); adds each renderer's
+    `texture_stats` (textures drawn and read from disk) into `stats`."""
     out: dict[str, str] = {}
     for layout in ("eixample", "oldtown"):
         city = SimCity.build(layout, seed=0, map_error="typical")
@@ -58,6 +62,9 @@ def render_fingerprints() -> dict[str, str]:
             (folder,) = write_sequences(city, tmp, count=1, seconds=3.0, seed=5, camera=cam, renderer=sim.renderer)
             for jpg in sorted((Path(folder) / "frames").glob("*.jpg")):
                 out[f"{layout}/seq/{jpg.stem}"] = _digest(cv2.imread(str(jpg)))
+        for key, n in getattr(sim.renderer, "texture_stats", {}).items():
+            if stats is not None:
+                stats[key] = stats.get(key, 0) + n
     return out
 
 
@@ -98,14 +105,80 @@ def environment() -> str:
 
 
 @pytest.fixture(scope="module")
-def fingerprints() -> dict[str, str]:
-    return render_fingerprints()
+def facade_dir(tmp_path_factory) -> Iterator[Path]:
+    """An empty facade disk cache for this module's renderers."""
+    folder = tmp_path_factory.mktemp("sim-facades")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(facadecache, "facade_cache_dir", lambda: folder)
+        yield folder
 
 
-def test_renders_are_bit_identical_to_the_original_renderer(fingerprints):
+@pytest.fixture(scope="module")
+def cold(facade_dir) -> tuple[dict[str, str], dict[str, int]]:
+    stats: dict[str, int] = {}
+    return render_fingerprints(stats), stats
+
+
+def _check_environment() -> None:
     if environment() != ENVIRONMENT:
         pytest.xfail(f"hashes were recorded with {ENVIRONMENT}, this is {environment()}")
+
+
+def test_renders_with_an_empty_disk_cache_are_bit_identical_to_the_original_renderer(cold):
+    _check_environment()
+    fingerprints, stats = cold
     assert fingerprints == RECORDED
+    assert stats["drawn"] > 100 and stats["read"] == 0
+
+
+def test_renders_from_textures_read_back_from_disk_are_bit_identical(cold, facade_dir):
+    _check_environment()
+    stats: dict[str, int] = {}
+    assert render_fingerprints(stats) == RECORDED  # new renderers: every texture comes from the files
+    assert stats == {"drawn": 0, "read": cold[1]["drawn"]}
+    assert len(list(facade_dir.glob("*.npy"))) == cold[1]["drawn"]
+
+
+def test_a_torn_or_misshapen_file_is_a_miss(tmp_path):
+    cache = facadecache.FacadeDiskCache(tmp_path)
+    tex = np.arange(2 * 3 * 4, dtype=np.uint8).reshape(2, 3, 4)
+    cache.store("a.npy", tex)
+    np.testing.assert_array_equal(cache.load("a.npy", (2, 3, 4)), tex)
+    assert cache.load("a.npy", (3, 2, 4)) is None
+    (tmp_path / "a.npy").write_bytes((tmp_path / "a.npy").read_bytes()[:-5])
+    assert cache.load("a.npy", (2, 3, 4)) is None
+    assert cache.load("absent.npy", (2, 3, 4)) is None
+    assert (cache.hits, cache.misses) == (1, 3)
+    assert [p.name for p in tmp_path.iterdir()] == ["a.npy"]  # no temp file left behind
+
+
+def test_the_disk_keeps_the_most_recently_used_textures_within_its_bound(tmp_path):
+    tex = np.zeros((100, 100, 4), np.uint8)  # 40 000 bytes plus a 128-byte header
+    cache = facadecache.FacadeDiskCache(tmp_path, limit_bytes=5 * 40_128)
+    for k in range(5):
+        cache.store(f"{k}.npy", tex)
+        os.utime(tmp_path / f"{k}.npy", (1000.0 + k, 1000.0 + k))
+    cache.load("0.npy", tex.shape)  # used last: kept
+    cache.store("5.npy", tex)  # over the bound: down to 75 % of it, the least recently used first
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["0.npy", "4.npy", "5.npy"]
+    assert cache.load("1.npy", tex.shape) is None
+
+
+def test_a_texture_name_depends_on_every_input_and_on_the_drawing_code(monkeypatch):
+    city = SimCity.build("eixample", seed=0, map_error="none")
+    fac, other = city.facades[0], city.facades[1]
+    base = facadecache.texture_name(fac, 20.0, 15.0, 2, 32.0, False)
+    variants = [
+        facadecache.texture_name(other, 20.0, 15.0, 2, 32.0, False),
+        facadecache.texture_name(fac, 20.5, 15.0, 2, 32.0, False),
+        facadecache.texture_name(fac, 20.0, 15.5, 2, 32.0, False),
+        facadecache.texture_name(fac, 20.0, 15.0, 3, 32.0, False),
+        facadecache.texture_name(fac, 20.0, 15.0, 2, 16.0, False),
+        facadecache.texture_name(fac, 20.0, 15.0, 2, 32.0, True),
+    ]
+    monkeypatch.setattr(facadecache, "code_digest", lambda: "edited drawing code")
+    variants.append(facadecache.texture_name(fac, 20.0, 15.0, 2, 32.0, False))
+    assert len({base, *variants}) == 8
 
 
 if __name__ == "__main__":

@@ -24,8 +24,9 @@ from spotter.fileio import atomic_path, atomic_write_json, file_lock, sha256_byt
 from spotter.mapdata import MapData
 from spotter.sim.appearance import NEUTRAL, Appearance
 from spotter.sim.city import SimCity
+from spotter.sim.facadecache import FacadeDiskCache, texture_name
 from spotter.sim.occluders import Occluder, occluder_quads
-from spotter.sim.textures import facade_texture, ground_texture
+from spotter.sim.textures import facade_texture, ground_texture, texture_shape
 
 SKY, GROUND = -1, -2
 GroundLevels = tuple[list[np.ndarray], tuple[float, float, float, float], float]
@@ -146,7 +147,8 @@ class _Target:
 
 
 class Renderer:
-    """Renders a SimCity; facade textures are generated lazily and kept in a bounded LRU cache."""
+    """Renders a SimCity; facade textures are generated lazily and kept in a bounded LRU cache in memory and, with
+    `disk_cache`, on disk for every process and later build (`spotter.sim.facadecache`)."""
 
     def __init__(
         self,
@@ -156,6 +158,7 @@ class Renderer:
         near_m: float = 0.1,
         far_m: float = 400.0,
         cache_mb: float = 384.0,
+        disk_cache: bool = True,
     ) -> None:
         self.city = city
         self.ppm, self.piece_m, self.near, self.far = ppm, piece_m, near_m, far_m
@@ -178,11 +181,18 @@ class Renderer:
         self._cache: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
         self._cache_bytes, self._cache_limit = 0, int(cache_mb * 2**20)
         self._lock = threading.Lock()
+        self.disk = FacadeDiskCache() if disk_cache else None
+        self.textures_drawn = 0
 
     @property
     def texture_cache(self) -> tuple[int, int]:
         """(bytes, count) of the facade textures held in the cache."""
         return self._cache_bytes, len(self._cache)
+
+    @property
+    def texture_stats(self) -> dict[str, int]:
+        """Facade textures this renderer drew, and read from the disk cache (the memory cache's hits not counted)."""
+        return {"drawn": self.textures_drawn, "read": self.disk.hits if self.disk else 0}
 
     def wall_texture(self, wall: int, level: int = 0) -> np.ndarray:
         """RGBA texture of a wall at level of detail `level` (ppm / 2**level pixels per metre), cached (LRU)."""
@@ -192,15 +202,7 @@ class Renderer:
             if tex is not None:
                 self._cache.move_to_end(key)
                 return tex
-        b = int(self.wall_building[wall])
-        tex = facade_texture(
-            self.city.facades[b],
-            float(self.wall_len[wall]),
-            float(self.wall_height[wall]),
-            int(self.wall_key[wall]),
-            self.ppm / 2**level,
-            blank=bool(self.party[wall]),
-        )
+        tex = self._facade(wall, self.ppm / 2**level)
         with self._lock:
             if key not in self._cache:
                 self._cache[key] = tex
@@ -208,6 +210,26 @@ class Renderer:
             while self._cache_bytes > self._cache_limit and len(self._cache) > 1:
                 _, old = self._cache.popitem(last=False)
                 self._cache_bytes -= old.nbytes
+        return tex
+
+    def _facade(self, wall: int, ppm: float) -> np.ndarray:
+        """A wall's texture at `ppm`: read from the disk cache, else drawn (and stored there)."""
+        args = (
+            self.city.facades[int(self.wall_building[wall])],
+            float(self.wall_len[wall]),
+            float(self.wall_height[wall]),
+            int(self.wall_key[wall]),
+            ppm,
+            bool(self.party[wall]),
+        )
+        name = texture_name(*args) if self.disk else ""
+        tex = self.disk.load(name, (*texture_shape(args[1], args[2], ppm), 4)) if self.disk else None
+        if tex is None:
+            tex = facade_texture(*args)
+            with self._lock:
+                self.textures_drawn += 1
+            if self.disk:
+                self.disk.store(name, tex)
         return tex
 
     def render(

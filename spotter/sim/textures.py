@@ -228,6 +228,11 @@ def _ground_floor(img, rng, fac: FacadeParams, ppm: float, width_m: float, wall_
             x += fac.spacing * ppm
 
 
+def texture_shape(width_m: float, height_m: float, ppm: float) -> tuple[int, int]:
+    """(rows, columns) of a wall's texture at `ppm` pixels per metre."""
+    return max(2, int(round(height_m * ppm))), max(2, int(round(width_m * ppm)))
+
+
 def facade_texture(
     fac: FacadeParams, width_m: float, height_m: float, wall_key: int, ppm: float, blank: bool = False
 ) -> np.ndarray:
@@ -238,7 +243,7 @@ def facade_texture(
     wall: material and wear only.
     """
     streams = [np.random.default_rng([fac.seed, wall_key, k]) for k in range(4)]
-    w, h = max(2, int(round(width_m * ppm))), max(2, int(round(height_m * ppm)))
+    h, w = texture_shape(width_m, height_m, ppm)
     img = _material(fac, streams[0], h, w, ppm)
     _wear(img, fac, streams[1], ppm)
     rng = streams[2]
