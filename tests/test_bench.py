@@ -86,6 +86,13 @@ def test_suites_are_named_dicts_with_the_paper_layouts_and_sigmas():
     assert sig[0] < sig[-1]  # GPS quality differs per layout
     with pytest.raises(InputError, match="unknown suite 'huge' \\(choose from smoke, quick, paper\\)"):
         get_suite("huge")
+    assert paper["worlds"] == ["typical", "none", "poor"]
+    assert get_suite("paper", "none")["worlds"] == ["none"]
+    assert get_suite("paper", "typical, none")["worlds"] == ["typical", "none"]  # the first is the main world
+    with pytest.raises(InputError, match="^unknown world 'ideal' \\(choose from none, typical, poor\\)$"):
+        get_suite("paper", "typical,ideal")
+    with pytest.raises(InputError, match="^a world is named twice in 'none,none'$"):
+        get_suite("paper", "none,none")
 
 
 def test_stamps_reuse_only_matching_keys(tmp_path):

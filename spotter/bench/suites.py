@@ -145,15 +145,20 @@ WORLDS = ("none", "typical", "poor")
 
 
 def get_suite(name: str, world: str | None = None) -> dict[str, Any]:
-    """A deep copy of the named suite (callers may edit it), in one `world` only when given; unknown names are
-    InputErrors listing the choices."""
+    """A deep copy of the named suite (callers may edit it), in the given worlds only when `world` names them (one,
+    or several separated by commas, the first being the main one); unknown names are InputErrors listing the
+    choices."""
     if name not in SUITES:
         raise InputError(f"unknown suite '{name}' (choose from {', '.join(SUITES)})")
-    if world is not None and world not in WORLDS:
-        raise InputError(f"unknown world '{world}' (choose from {', '.join(WORLDS)})")
+    worlds = [w.strip() for w in world.split(",")] if world is not None else None
+    for w in worlds or []:
+        if w not in WORLDS:
+            raise InputError(f"unknown world '{w}' (choose from {', '.join(WORLDS)})")
+    if worlds is not None and len(set(worlds)) != len(worlds):
+        raise InputError(f"a world is named twice in '{world}'")
     suite = copy.deepcopy(SUITES[name])
-    if world is not None:
-        suite["worlds"] = [world]
+    if worlds is not None:
+        suite["worlds"] = worlds
     for seq_name, seq in suite["sequences"].items():
         if seq["city"] not in suite["cities"]:
             raise InputError(f"suite '{name}': sequence set '{seq_name}' names unknown city '{seq['city']}'")

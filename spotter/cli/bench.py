@@ -64,8 +64,9 @@ def bench(
     out: Path = typer.Option(..., help="Output folder for results.json, results.md and plots."),
     world: str | None = typer.Option(
         None,
-        help="Run in this world only: none | typical | poor (map and street-view pose errors); default: "
-        "the suite's worlds (typical first; the paper suite adds none and poor beside it).",
+        help="Run in these worlds only: none | typical | poor (map and street-view pose errors), or several "
+        "separated by commas, the first being the main one (e.g. typical,none); default: the suite's worlds "
+        "(typical first; the paper suite adds none and poor beside it).",
     ),
     profile: str = typer.Option(
         BOTH,
