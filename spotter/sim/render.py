@@ -259,7 +259,7 @@ class Renderer:
             if not self._may_see(tgt, occ):
                 continue
             for q in occluder_quads(occ):
-                n = np.cross(q.down, q.right)
+                n = _cross(q.down, q.right)
                 n = n / max(np.linalg.norm(n), 1e-9)
                 if np.dot(n, C - (q.top_left - self.origin)) < 0:
                     n = -n
@@ -412,16 +412,20 @@ class Renderer:
         bx0, by0, bx1, by1 = max(bx0, 0), max(by0, 0), min(bx1, tgt.width), min(by1, tgt.height)
         if bx1 <= bx0 or by1 <= by0:
             return
-        n_world = np.cross(right, down) if normal is None else normal  # any scale: only n/d enters 1/z
+        n_world = _cross(right, down) if normal is None else normal  # any scale: only n/d enters 1/z
         n_cam = R @ n_world
         d = float(n_world @ (top_left - C))
         if abs(d) < 1e-9:
             return
         us = (np.arange(bx0, bx1, dtype=np.float32) - K[0, 2]) / K[0, 0]
         vs = (np.arange(by0, by1, dtype=np.float32) - K[1, 2]) / K[1, 1]
-        inv = (n_cam[0] / d) * us[None, :] + (n_cam[1] / d) * vs[:, None] + np.float32(n_cam[2] / d)
+        a, b, c = n_cam[0] / d, n_cam[1] / d, np.float32(n_cam[2] / d)
         zmax = z_range[1] if z_range else self.far
         buf = tgt.inv_z[by0:by1, bx0:bx1]
+        top = _plane_max(float(a), float(b), float(c), us, vs)
+        if top < 1.0 / zmax or top <= float(buf.min()):  # no pixel can pass the tests below: skip their passes
+            return
+        inv = a * us[None, :] + b * vs[:, None] + c
         m = (inv > buf) & (inv <= 1.0 / near) & (inv >= 1.0 / zmax)
         if not m.any():
             return
@@ -443,11 +447,13 @@ class Renderer:
         m &= patch[:, :, 3] > 127
         if not m.any():
             return
-        # masked copies in place: a few times faster than boolean fancy indexing, which gathers indices first
-        np.copyto(buf, inv, where=m, casting="same_kind")
-        np.copyto(tgt.rgb[by0:by1, bx0:bx1], patch[:, :, :3], where=m[:, :, None])
-        np.copyto(tgt.instance[by0:by1, bx0:bx1], np.int32(instance), where=m)
-        np.copyto(tgt.surface[by0:by1, bx0:bx1], np.int32(surface), where=m)
+        # masked copies in place with OpenCV (cv2.copyTo writes into the views): about 4 times faster than
+        # np.copyto(where=), which is itself faster than boolean fancy indexing
+        mask = m.view(np.uint8)
+        cv2.copyTo(inv.astype(np.float32), mask, buf)
+        cv2.copyTo(patch[:, :, :3], mask, tgt.rgb[by0:by1, bx0:bx1])
+        cv2.copyTo(np.full(m.shape, instance, np.int32), mask, tgt.instance[by0:by1, bx0:bx1])
+        cv2.copyTo(np.full(m.shape, surface, np.int32), mask, tgt.surface[by0:by1, bx0:bx1])
 
     def _shade(
         self, tgt: _Target, depth: np.ndarray, normals: np.ndarray, shadow_h: np.ndarray, app: Appearance
@@ -481,7 +487,7 @@ class Renderer:
             shadowed = hit & (band > 0) & (height < band)
             f = np.where(shadowed, f - np.take((app.diffuse * lam * app.shadow_strength).astype(np.float32), idx), f)
         out = cv2.multiply(tgt.rgb, cv2.merge([f, f, f]), dtype=cv2.CV_8U)  # saturating, in one pass
-        np.copyto(out, sky, where=~hit[:, :, None])
+        cv2.copyTo(sky, (surf < 0).view(np.uint8), out)
         return out
 
 
@@ -496,6 +502,26 @@ def _party_walls(city: SimCity, p0: np.ndarray, p1: np.ndarray, normal: np.ndarr
     party = np.zeros(len(p0), bool)
     party[hit_pt[building[hit_pt] != hit_poly]] = True
     return party
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """np.cross of two 3-vectors with the same float64 operations, without its per-call array overhead."""
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
+def _plane_max(a: float, b: float, c: float, us: np.ndarray, vs: np.ndarray) -> float:
+    """An upper bound of a * u + b * v + c over the grid us x vs: the affine maximum lies at a corner; padded by
+    1e-9 of the terms' size, far above the rounding of the per-pixel float64 sums it bounds."""
+    u = max(a * float(us[0]), a * float(us[-1]))
+    v = max(b * float(vs[0]), b * float(vs[-1]))
+    size = (
+        abs(c)
+        + abs(a) * max(abs(float(us[0])), abs(float(us[-1])))
+        + abs(b) * max(abs(float(vs[0])), abs(float(vs[-1])))
+    )
+    return c + u + v + 1e-9 * size
 
 
 def _clip_near(cam: np.ndarray, near: float) -> np.ndarray:
