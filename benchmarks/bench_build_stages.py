@@ -6,8 +6,12 @@ Dask) and one torch thread (a worker's share of 2 cores with 2 workers), summing
 setup (imports, city, renderer, codebook), fetch (the simulator's rendering), mask, extract, lift, filter (facade
 and multi-view), global, write, truth (the landmarks' error against the simulator's walls) and other (the rest).
 CPU time, not wall time, so that other work on the machine matters less; the load average is recorded with it.
+Facade textures are read from the disk cache that every build shares (`spotter.sim.facadecache`, `--facade-cache
+shared`, as a rebuild or a second worker finds them) or drawn into an empty one (`cold`, a city's first build on a
+machine); `textures` counts those drawn and read. `--label` names the code measured (e.g. an older tree on
+PYTHONPATH, which has no facade cache: then `textures` is null).
 Run: .venv/bin/python benchmarks/bench_build_stages.py [--region eixample] [--tiles 3] [--config default|bench]
-     [--out docs/bench/build-stages.json]
+     [--facade-cache shared|cold] [--label TEXT] [--out docs/bench/build-stages.json]
 """
 
 from __future__ import annotations
@@ -64,12 +68,23 @@ def stage_table(summaries: list[dict[str, Any]]) -> dict[str, float]:
     return total
 
 
+def texture_stats(spec: dict[str, Any], config: dict[str, Any], catalog: str) -> dict[str, int] | None:
+    """Facade textures the build's renderer drew and read from disk (the sim provider is one per process and city)."""
+    from spotter.region import make_region_provider
+
+    region, cfg = RegionSpec.from_dict(spec), SpotterConfig.from_dict(config)
+    provider = make_region_provider(region, cfg, Path(catalog) / "cache" / "imagery")
+    return getattr(provider.sim.renderer, "texture_stats", None)
+
+
 def main() -> None:
     """Prepare in a child process, build the tiles cold here, and write per-stage CPU-s per viewpoint."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--region", default="eixample")
     parser.add_argument("--tiles", type=int, default=3, help="how many tiles (in tile-id order) to build")
     parser.add_argument("--config", choices=("default", "bench"), default="default")
+    parser.add_argument("--facade-cache", choices=("shared", "cold"), default="shared")
+    parser.add_argument("--label", default="", help="what code is measured (recorded in the output)")
     parser.add_argument("--out", type=Path, default=Path("docs/bench/build-stages.json"))
     args = parser.parse_args()
     spec = RegionSpec.make(args.region, None, None, "sim").to_dict()
@@ -81,16 +96,25 @@ def main() -> None:
             groups, codebook_id = pool.submit(prepare, spec, catalog, config).result()
         from spotter.tasks.build import build_one_tile
 
+        if args.facade_cache == "cold":  # this process only: the child that trained the codebook used the shared one
+            from spotter.sim import facadecache
+
+            empty = Path(tmp) / "sim-facades"
+            facadecache.facade_cache_dir = lambda: empty
         tiles = sorted(groups)[: args.tiles]
         start, cpu_start = time.perf_counter(), time.process_time()
         summaries = [build_one_tile(t, groups[t], spec, catalog, config, codebook_id) for t in tiles]
         wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
+        textures = texture_stats(spec, config, catalog)
     n = sum(s["viewpoints"] for s in summaries)
     stages = stage_table(summaries)
     first_setup = summaries[0]["stage_cpu_seconds"]["setup"]
     result = {
+        "label": args.label,
         "region": args.region,
         "config": args.config,
+        "facade_cache": args.facade_cache,
+        "textures": textures,
         "overrides": BENCH_CONFIG if args.config == "bench" else {},
         "torch_threads": int(os.environ["SPOTTER_TORCH_THREADS"]),
         "tiles": tiles,
@@ -107,6 +131,7 @@ def main() -> None:
     print(json.dumps(result, indent=1))
     command = (
         f"python benchmarks/bench_build_stages.py --region {args.region} --tiles {args.tiles} --config {args.config}"
+        f" --facade-cache {args.facade_cache}" + (f" --label '{args.label}'" if args.label else "")
     )
     write_raw_report(args.out, command, result)
 
