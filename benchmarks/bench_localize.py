@@ -10,11 +10,21 @@ policy in force: importing spotter makes it PASSIVE unless OMP_WAIT_POLICY is se
     .venv/bin/python benchmarks/bench_localize.py --workdir bench-out/localize --seconds 30
     .venv/bin/python benchmarks/bench_localize.py --db demo-out/catalog --sequence demo-out/sequences/seq_000 \
         --runtimes torch,onnx --rounds 2 --out docs/bench/localize-runtime.json
+
+A change is measured against the code before it with `--baseline DIR` (a checkout of that code, e.g. `git worktree
+add DIR <commit>`): every row then runs in a process of its own, the baseline's rows (DIR's spotter, this script)
+interleaved with the current code's, so both share the machine's load; the baseline's rows go to
+`--baseline-out`, with the same reference times. `--prefetch off,on` runs the current code with each
+`localizer.prefetch_features` value. Each row records the 1-minute load average at its start and ms per frame end
+to end (`ms_end_to_end`, what a user waits: with prefetching the features stage reports only the wait for the
+background extraction, so the engine's sum of stages undercounts).
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
+import hashlib
 import json
 import os
 import subprocess
@@ -67,8 +77,14 @@ def prepare(work: Path, layout: str, seconds: float, gps_sigma: float, seed: int
     return catalog, seq, gt
 
 
-def run_mode(catalog: Path, seq: Path, gt: Path, mode: str, out: Path, runtime: str = "auto") -> dict:
-    cfg = SpotterConfig().override({"localizer": {"feature_runtime": runtime}})
+def run_mode(
+    catalog: Path, seq: Path, gt: Path, mode: str, out: Path, runtime: str = "auto", prefetch: bool | None = None
+) -> dict:
+    over: dict = {"feature_runtime": runtime}
+    if prefetch is not None:
+        over["prefetch_features"] = prefetch
+    cfg = SpotterConfig().override({"localizer": over})
+    load = round(os.getloadavg()[0], 2)
     stamps: list[float] = []
     t0 = time.perf_counter()
     results, epsg = localize_sequence(catalog, seq, mode, cfg, on_frame=lambda r: stamps.append(time.perf_counter()))
@@ -80,17 +96,72 @@ def run_mode(catalog: Path, seq: Path, gt: Path, mode: str, out: Path, runtime: 
     return {
         "mode": mode,
         "feature_runtime": runtime,
+        "prefetch_features": getattr(cfg.localizer, "prefetch_features", None),
+        "code": code_version(),
+        "load_avg_1m": load,
         "frames": len(results),
         "localized": sum(r.status == "localized" for r in results),
         "ms_per_stage": {st: float(np.mean([r.ms.get(st, 0.0) for r in results[1:]])) for st in STAGES},
         "ms_engine": float(np.mean([r.ms_total for r in results[1:]])),
+        "ms_end_to_end": float(1000.0 * np.mean(steady)) if len(steady) else None,
         "fps_engine": s.fps,
         "fps_end_to_end": float(1.0 / np.mean(steady)) if len(steady) else None,
         "fps_including_startup": len(results) / wall,
         "ape_mean": s.ape_mean,
         "r5": s.r5,
         "r10": s.r10,
+        "trajectory_sha256": hashlib.sha256(trajectory_text(out).encode()).hexdigest(),
     }
+
+
+def trajectory_text(csv_path: Path) -> str:
+    """A run's trajectory CSV without its ms_* columns: equal text, equal results."""
+    with open(csv_path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    keep = [i for i, name in enumerate(rows[0]) if not name.startswith("ms_")] if rows else []
+    return "\n".join(",".join(r[i] for i in keep) for r in rows)
+
+
+def code_version() -> dict:
+    """Where the spotter package this process runs comes from, and that checkout's commit (dirty: with changes)."""
+    import spotter
+
+    root = Path(spotter.__file__).resolve().parent.parent
+    git = ["git", "-C", str(root)]
+    try:
+        commit = subprocess.run([*git, "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+        dirty = bool(
+            subprocess.run([*git, "status", "--porcelain", "--", "spotter"], capture_output=True, text=True).stdout
+        )
+    except (OSError, subprocess.CalledProcessError):
+        commit, dirty = None, None
+    return {"path": str(root), "commit": commit, "dirty": dirty}
+
+
+def run_row_in_process(code: Path, spec: dict) -> dict:
+    """One row in a fresh process whose `spotter` is the checkout at `code` (this script, that package)."""
+    env = {**os.environ, "PYTHONPATH": str(code)}
+    done = subprocess.run(
+        [sys.executable, str(Path(__file__).resolve()), "--row", json.dumps(spec)],
+        env=env,
+        cwd=Path.cwd(),
+        capture_output=True,
+        text=True,
+    )
+    if done.returncode != 0:
+        sys.stderr.write(done.stderr)
+        raise SystemExit(f"a row failed ({code}): {spec}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _print_row(r: dict, label: str) -> None:
+    stages = "  ".join(f"{k} {v:6.1f}" for k, v in r["ms_per_stage"].items())
+    pf = {True: " prefetch", False: "", None: ""}[r.get("prefetch_features")]
+    print(
+        f"{label:>8} {r['mode']:>4} {r['feature_runtime']:>5}{pf}: end to end {r['ms_end_to_end']:6.1f} ms, engine"
+        f" {r['ms_engine']:6.1f} ms | {stages} | localized {r['localized']}/{r['frames']} | load {r['load_avg_1m']}",
+        flush=True,
+    )
 
 
 def main() -> None:
@@ -102,9 +173,30 @@ def main() -> None:
     ap.add_argument("--db", type=Path, help="an existing database (catalog or device folder) instead of building one")
     ap.add_argument("--sequence", type=Path, help="the sequence folder to localize with --db (holds gt.csv)")
     ap.add_argument("--runtimes", default="auto", help="comma-separated localizer.feature_runtime values")
+    ap.add_argument(
+        "--prefetch",
+        default="",
+        help="comma-separated localizer.prefetch_features values (on, off); default: the config's",
+    )
     ap.add_argument("--rounds", type=int, default=1, help="times each (mode, runtime) runs, interleaved")
     ap.add_argument("--out", type=Path, help="write the raw rows here as JSON (with machine, reference and command)")
+    ap.add_argument("--baseline", type=Path, help="a checkout of the code to compare against, run interleaved")
+    ap.add_argument("--baseline-out", type=Path, help="write the baseline's rows here (with --baseline)")
+    ap.add_argument("--row", help=argparse.SUPPRESS)  # internal: run the row this JSON names, print it as JSON
     args = ap.parse_args()
+    if args.row:
+        spec = json.loads(args.row)
+        row = run_mode(
+            *(Path(spec[k]) for k in ("catalog", "seq", "gt")),
+            spec["mode"],
+            Path(spec["out"]),
+            spec["runtime"],
+            spec["prefetch"],
+        )
+        print(json.dumps(row))
+        return
+    if args.baseline and not args.baseline_out:
+        ap.error("--baseline needs --baseline-out")
     args.workdir.mkdir(parents=True, exist_ok=True)
     if args.db:
         if not args.sequence:
@@ -112,31 +204,42 @@ def main() -> None:
         catalog, seq, gt = args.db, args.sequence, args.sequence / "gt.csv"
     else:
         catalog, seq, gt = prepare(args.workdir, args.layout, args.seconds, 0.0, args.seed)
-    rows = []
+    on_off = {"on": True, "off": False, "true": True, "false": False}
+    prefetches = [on_off[v.strip().lower()] for v in args.prefetch.split(",") if v.strip()] or [None]
+    current = Path(code_version()["path"])
+    rows: list[dict] = []
+    base_rows: list[dict] = []
     reference = []
     for _ in range(args.rounds):  # GPS-free starts from the sequence's first GPS fix with its sigma (the default)
         reference.append(reference_ms())
         for mode in ("gps", "free"):
             for runtime in args.runtimes.split(","):
-                rows.append(run_mode(catalog, seq, gt, mode, args.workdir / f"{mode}-{runtime}.csv", runtime))
-                r = rows[-1]
-                stages = "  ".join(f"{k} {v:6.1f}" for k, v in r["ms_per_stage"].items())
-                print(
-                    f"{r['mode']:>4} {runtime:>5}: engine {r['ms_engine']:6.1f} ms ({r['fps_engine']:.1f} FPS), end to"
-                    f" end {r['fps_end_to_end']:.1f} FPS | {stages} | localized {r['localized']}/{r['frames']}",
-                    flush=True,
-                )
+                out = args.workdir / f"{mode}-{runtime}.csv"
+                spec = {"catalog": str(catalog), "seq": str(seq), "gt": str(gt), "mode": mode, "runtime": runtime}
+                if args.baseline:
+                    base = {**spec, "out": str(args.workdir / f"baseline-{mode}-{runtime}.csv"), "prefetch": None}
+                    base_rows.append(run_row_in_process(args.baseline, base))
+                    _print_row(base_rows[-1], "baseline")
+                for prefetch in prefetches:
+                    if args.baseline:
+                        rows.append(run_row_in_process(current, {**spec, "out": str(out), "prefetch": prefetch}))
+                    else:
+                        rows.append(run_mode(catalog, seq, gt, mode, out, runtime, prefetch))
+                    _print_row(rows[-1], "current")
+    payload = {
+        "database": str(catalog),
+        "sequence": str(seq),
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+        "reference": REFERENCE,
+        "reference_ms": reference,
+    }
+    command = " ".join(["python", *sys.argv])
     if args.out:
-        payload = {
-            "database": str(catalog),
-            "sequence": str(seq),
-            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
-            "reference": REFERENCE,
-            "reference_ms": reference,
-        }
-        write_raw_report(args.out, " ".join(["python", *sys.argv]), {**payload, "rows": rows})
+        write_raw_report(args.out, command, {**payload, "rows": rows})
     else:
         print(json.dumps(rows, indent=1))
+    if args.baseline:
+        write_raw_report(args.baseline_out, command, {**payload, "baseline": str(args.baseline), "rows": base_rows})
 
 
 if __name__ == "__main__":

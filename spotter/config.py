@@ -151,6 +151,9 @@ class LocalizerConfig:
     tile_cache_size: int = 9
     # not in the paper: where the query's feature network runs ('auto': onnxruntime where installed, else torch)
     feature_runtime: str = "auto"
+    # not in the paper: extract frame t+1's features in a background thread while frame t is matched and posed
+    # (spotter.localize.run.PrefetchingExtractor; the features are the same either way)
+    prefetch_features: bool = False
     # not numbered in the paper: verification threshold, what counts as "strongly matched" for the early
     # stop, the neighbour-agreement boost per agreeing candidate, RANSAC confidences, a cold-start pool size
     homography_reproj_px: float = 8.0

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
+import numpy as np
 
 from spotter.camera import Intrinsics
 from spotter.config import LocalizerConfig, SpotterConfig
@@ -19,6 +21,7 @@ from spotter.localize.sequence import Sequence, read_sequence
 from spotter.localize.start import DEFAULT, Start, resolve_start
 from spotter.localize.tilestore import TileStore
 from spotter.tiles.bundle import BundleTrust
+from spotter.vision.features.base import Features, LocalFeatureExtractor
 from spotter.vision.globaldesc.base import GlobalDescriptor
 from spotter.weights import localizer_weights
 
@@ -151,10 +154,84 @@ def localize_sequence(
         raise InputError(f"{Path(sequence) / 'frames.csv'}: mode gps needs gps_lat/gps_lon/gps_sigma, none given")
     store = TileStore.open(db, cfg.localizer.tile_cache_size, trust)
     loc = build_localizer(store, seq, mode, cfg, start, memo)
+    prefetch = PrefetchingExtractor(loc.extractor) if cfg.localizer.prefetch_features else None
+    if prefetch is not None:
+        loc.extractor = prefetch
     results = []
-    for fin in frame_inputs(seq, store.epsg, loc.K):
-        res = loc.process(fin)
-        results.append(res)
-        if on_frame is not None:
-            on_frame(res)
+    frames = frame_inputs(seq, store.epsg, loc.K)
+    try:
+        fin = next(frames, None)
+        while fin is not None:
+            nxt = next(frames, None)
+            if prefetch is not None and nxt is not None:
+                prefetch.queue(nxt.image, loc.max_keypoints)
+            res = loc.process(fin)
+            results.append(res)
+            if on_frame is not None:
+                on_frame(res)
+            fin = nxt
+    finally:
+        if prefetch is not None:
+            loc.extractor = prefetch.inner
+            prefetch.close()
     return results, store.epsg
+
+
+class PrefetchingExtractor:
+    """An extractor that extracts the next frame's features in a background thread while the engine works on the
+    current frame (`localizer.prefetch_features`).
+
+    `queue(image, k)` names the image the engine will ask for next; the thread starts on it as soon as the engine's
+    current `extract` call returns (so one extraction runs at a time, beside the matching and pose of the frame that
+    was just extracted). `extract` returns the thread's result when asked for that very image object with the same
+    `k` and no mask, else extracts here; the features are the inner extractor's either way. A frame whose features
+    the engine takes from a memo never calls `extract`, so nothing is queued on its behalf and a fully memoised run
+    extracts nothing.
+    """
+
+    def __init__(self, inner: LocalFeatureExtractor) -> None:
+        self.inner = inner
+        self.name, self.dim = inner.name, inner.dim
+        self._queued: tuple[np.ndarray, int] | None = None
+        self._pending: tuple[np.ndarray, int, Future[Features]] | None = None
+        self._pool: ThreadPoolExecutor | None = None
+        self.prefetched = 0  # extract calls answered by the thread
+
+    def queue(self, image: np.ndarray | None, max_keypoints: int) -> None:
+        """The image the next `extract` call is expected for (None, empty and flat images are not extracted by the
+        engine and are not queued)."""
+        blank = image is None or image.size == 0 or int(image.max()) == int(image.min())
+        self._queued = None if blank else (image, int(max_keypoints))
+
+    def extract(self, image: np.ndarray, max_keypoints: int, mask: np.ndarray | None = None) -> Features:
+        """The features of `image`: the background thread's when it was queued, else extracted now; then the thread
+        starts on the queued image."""
+        pending, self._pending = self._pending, None
+        if pending is not None and pending[0] is image and pending[1] == max_keypoints and mask is None:
+            feats = pending[2].result()
+            self.prefetched += 1
+        else:
+            if pending is not None:  # not the frame it was queued for: its work is not used
+                _drop(pending[2])
+            feats = self.inner.extract(image, max_keypoints, mask)
+        queued, self._queued = self._queued, None
+        if queued is not None and queued[0] is not image:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(1, thread_name_prefix="spotter-prefetch")
+            self._pending = (*queued, self._pool.submit(self.inner.extract, *queued))
+        return feats
+
+    def close(self) -> None:
+        """Wait for (and drop) any extraction in flight and end the thread."""
+        pending, self._pending, self._queued = self._pending, None, None
+        if pending is not None:
+            _drop(pending[2])
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+
+def _drop(future: Future[Features]) -> None:
+    """Cancel a background extraction, or wait for it to end (its result or error unused)."""
+    if not future.cancel():
+        future.exception()
