@@ -16,6 +16,7 @@ from spotter.config import LocalizerConfig
 from spotter.geo import TileKey, tile_id
 from spotter.localize import retrieval
 from spotter.localize.engine import FrameInput, Localizer
+from spotter.localize.policies import FreePolicy, GpsPolicy
 from spotter.localize.priors import AcquisitionPrior
 from spotter.localize.streetgraph import StreetGraph
 from spotter.localize.tilestore import TileStore, ViewIndex
@@ -219,7 +220,7 @@ def test_gps_mode_localizes_a_walk(world, tile):
         assert res.sigma_r_m == pytest.approx(2.0)  # sub-pixel RMSE over 40+ inliers clips to the floor
         assert res.heading_deg == pytest.approx(20.0, abs=1.0)
     assert max(errs) < 1.0
-    assert loc.radius.scale == 0.5  # 11 successes: λ at its floor
+    assert loc.track.radius.scale == 0.5  # 11 successes: λ at its floor
 
 
 def test_gps_mode_statuses_for_frames_that_cannot_localize(world, tile):
@@ -420,7 +421,7 @@ def test_gps_mode_between_fixes_uses_the_latest_fix_until_the_filter_exists(worl
     first = loc.process(FrameInput("0", 0.0, black, (truth[0][0], truth[0][1], 3.0)))
     assert first.status == "predicted_only"
     # 1 Hz GPS: frame 1 has no fix; the fix of frame 0 (sigma 3 + 2.5·0.2 m) centres the search
-    assert loc._aged_fix(0.2) == pytest.approx((truth[0][0], truth[0][1], 3.5))
+    assert loc.policy.aged_fix(loc.track, 0.2) == pytest.approx((truth[0][0], truth[0][1], 3.5))
     res = loc.process(FrameInput("1", 0.2, frames[1][2], None))
     assert res.status == "unconfirmed" and res.gps_easting is None
     assert math.hypot(res.pnp_easting - truth[1][0], res.pnp_northing - truth[1][1]) < 0.5
@@ -475,11 +476,47 @@ def test_free_mode_carries_a_lost_track_along_the_odometry(world, tile):
     out, tracking = [], []
     for k, t, img in frames:
         out.append(loc.process(FrameInput(str(k), t, black if 25 <= k < 100 else img, None, (1.4 * 0.2, 0.0))))
-        tracking.append(loc.kf is not None)
-    assert loc.aligner.rotation is not None and out[24].status == "localized"
+        tracking.append(loc.track.tracking)
+    assert loc.track.aligner.rotation is not None and out[24].status == "localized"
     assert {r.status for r in out[25:100]} == {"predicted_only"}
     # lost once 8 s have passed since the success at frame 24 (t = 4.8 s), i.e. from t > 12.8 s = frame 65
     assert tracking[:65] == [False] + [True] * 64 and not any(tracking[65:100])
     err = [math.hypot(r.easting - C[0], r.northing - C[1]) for r, C in zip(out, truth, strict=True)]
     assert max(err[25:100]) < 1.5  # frozen at the loss, frame 99 would be 0.28 m x 33 frames = 9 m off
     assert out[-1].status == "localized" and err[-1] < 1.0
+
+
+def test_the_localizer_exposes_its_policy_and_track_state(world, tile):
+    """`policy` is the mode's, `track` the state over the sequence; `kf`, `radius` and `aligner` are views of it."""
+    replay = Replay()
+    frames, truth = walk(world, replay, 2)
+    for mode, policy in (("gps", GpsPolicy), ("free", FreePolicy)):
+        loc = make_localizer(tile, replay, mode, start=AcquisitionPrior(truth[0][0], truth[0][1], 3.0))
+        assert isinstance(loc.policy, policy) and loc.policy.name == mode
+        assert (loc.track.acquire is not None) == (mode == "free")
+        for k, t, img in frames:
+            loc.process(FrameInput(str(k), t, img, (truth[k][0], truth[k][1], 3.0)))
+        assert loc.track.tracking and loc.kf is loc.track.kf and loc.track.t_prev == frames[-1][1]
+        assert loc.radius is loc.track.radius and loc.aligner is loc.track.aligner
+
+
+def test_gps_mode_drops_a_track_that_the_fixes_disown_and_reacquires(world, tile):
+    """Fixes 100 m east of a locked filter (σ 5 m) from frame 3: the filter's offsets from the fixes (frames 2, 3, 4:
+    0, 100, 100 m) average farther than 3·5/√3 + 15 m at the third, so the filter is dropped, the search restarts
+    around the fix at λ_init and the fix is the estimate; once the fixes are right again the track is re-acquired
+    by two agreeing PnP positions."""
+    replay = Replay()
+    frames, truth = walk(world, replay, 10)
+    loc = make_localizer(tile, replay, "gps")
+    out, tracking, scale = [], [], []
+    for (k, t, img), C in zip(frames, truth, strict=True):
+        off = 100.0 if 3 <= k < 6 else 0.0
+        out.append(loc.process(FrameInput(str(k), t, img, (C[0] + off, C[1], 5.0))))
+        tracking.append(loc.track.tracking)
+        scale.append(loc.track.radius.scale)
+    assert [r.status for r in out[:4]] == ["unconfirmed", "localized", "localized", "localized"]
+    assert tracking == [False, True, True, True, False, False, False, True, True, True]
+    assert out[4].status != "localized" and scale[4] == pytest.approx(LocalizerConfig().lambda_init * 1.3)
+    assert all(r.easting == pytest.approx(C[0] + 100.0) for r, C in zip(out[4:6], truth[4:6], strict=True))
+    assert [r.status for r in out[6:]] == ["unconfirmed"] + ["localized"] * 3
+    assert math.hypot(out[-1].easting - truth[-1][0], out[-1].northing - truth[-1][1]) < 1.0

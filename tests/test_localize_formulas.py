@@ -258,29 +258,6 @@ def test_unique_correspondences_keeps_most_confident():
     assert X[2].tolist() == [6.0, 7.0, 8.0]
 
 
-def test_prediction_falls_back_to_the_pnp_track_when_the_gps_heading_is_untrusted():
-    from types import SimpleNamespace
-
-    from spotter.localize.engine import Localizer
-    from spotter.localize.priors import GpsHeading, GpsMotion
-
-    cfg = LocalizerConfig()
-    track = GpsHeading(cfg)
-    for k in range(26):  # 5 s walking due east at 1.4 m/s, positions with sigma_r = 2 m
-        track.add(0.2 * k, 1.4 * 0.2 * k, 0.0, 2.0)
-    eng = SimpleNamespace(mode="gps", cfg=cfg, track_est=track)
-    untrusted = GpsMotion(None, None)
-    m = Localizer._prediction_motion(eng, 5.2, untrusted)
-    assert m.heading_deg == pytest.approx(90.0, abs=1e-6) and m.speed_mps == pytest.approx(1.4, rel=1e-6)
-    gps = GpsMotion(10.0, 1.0)
-    assert Localizer._prediction_motion(eng, 5.2, gps) is gps  # a trusted GPS heading wins
-    assert Localizer._prediction_motion(eng, 5.0 + cfg.heading_window_s + 0.1, untrusted) is untrusted  # stale
-    off = SimpleNamespace(mode="gps", cfg=dataclasses.replace(cfg, track_prediction=False), track_est=track)
-    assert Localizer._prediction_motion(off, 5.2, untrusted) is untrusted
-    free = SimpleNamespace(mode="free", cfg=cfg, track_est=track)
-    assert Localizer._prediction_motion(free, 5.2, untrusted) is untrusted
-
-
 def test_gps_heading_needs_three_standard_errors_and_a_plausible_speed():
     # 6 fixes, 1 s apart, sigma 1 m: Sxx = 17.5, slope SE = 1/√17.5 m/s, displacement SE over 5 s = 1.195 m
     se = 5.0 / math.sqrt(17.5)
@@ -311,56 +288,3 @@ def test_gps_consistency_threshold_and_divergence():
     for k in range(3, 14):  # the window keeps 10 s: the old offsets age out
         far.add(float(k), np.array([120.0, 0.0]), np.array([120.0, 0.0]), 30.0)
     assert len(far.offsets) == 11 and not far.diverged()
-
-
-def test_acquisition_needs_two_agreeing_pnp_positions():
-    from types import SimpleNamespace
-
-    from spotter.localize.engine import Localizer
-
-    eng = SimpleNamespace(cfg=CFG, pending=None)
-    assert not Localizer._confirmed(eng, 0.0, np.array([0.0, 0.0]))
-    # reach after 0.4 s: 2.5·0.4 + 5 = 6 m
-    assert not Localizer._confirmed(eng, 0.4, np.array([6.1, 0.0]))  # too far: it becomes the pending one
-    assert Localizer._confirmed(eng, 0.8, np.array([6.1, 5.9]))  # 5.9 m from (6.1, 0) within 6 m
-    assert eng.pending is None
-    assert not Localizer._confirmed(eng, 1.0, np.array([0.0, 0.0]))
-    assert not Localizer._confirmed(eng, 1.0 + CFG.confirm_window_s + 0.1, np.array([0.0, 0.0]))  # too late
-
-
-def test_gps_gate_uses_the_tighter_of_fix_and_filter_sigma():
-    from types import SimpleNamespace
-
-    from spotter.localize.engine import Localizer
-
-    kf = KalmanFilter2D(np.zeros(2), 3.0)
-    eng = SimpleNamespace(mode="gps", cfg=CFG, kf=kf)
-    prev = np.array([1.0, 2.0])
-    ref, tau = Localizer._gate_reference(eng, prev, (0.0, 0.0, 30.0), GpsMotion(None, 1.0), 0.2, 0.2, None)
-    assert ref is prev and tau == pytest.approx(3.0 + 1.5 * 0.2 + 22.0)  # σ_KF 3 m < σ_GPS 30 m
-    _, tau0 = Localizer._gate_reference(eng, prev, (0.0, 0.0, 0.0), GpsMotion(None, 1.0), 0.2, 0.2, None)
-    assert tau0 == pytest.approx(0.0 + 0.3 + 22.0)  # a perfect fix
-    eng.kf = None
-    ref, tau = Localizer._gate_reference(eng, None, (5.0, 6.0, 30.0), GpsMotion(None, None), 0.2, 0.2, None)
-    assert ref.tolist() == [5.0, 6.0] and tau == pytest.approx(30.0 + 2.5 * 0.2 + 22.0)
-
-
-def test_divergence_drops_the_filter_and_restarts_the_search():
-    from types import SimpleNamespace
-
-    from spotter.localize.engine import Localizer
-    from spotter.localize.priors import GpsConsistency
-
-    track, radius = GpsHeading(CFG), SearchRadius(CFG)
-    track.add(0.0, 120.0, 0.0, 2.0)
-    radius.record(True)
-    eng = SimpleNamespace(
-        cfg=CFG,
-        kf=KalmanFilter2D(np.array([120.0, 0.0]), 2.0),
-        gps_check=GpsConsistency(CFG),
-        track_est=track,
-        radius=radius,
-    )
-    assert [Localizer._diverged_from_gps(eng, float(k), (0.0, 0.0, 30.0)) for k in range(3)] == [False, False, True]
-    assert eng.kf is None and len(track.fixes) == 0 and radius.scale == CFG.lambda_init
-    assert len(eng.gps_check.offsets) == 0

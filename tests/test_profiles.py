@@ -160,7 +160,7 @@ def test_paper_gps_prior_is_the_latest_fix_on_every_frame(world, tile):
     assert out["default"][:3] == ["unconfirmed", "localized", "localized"] and out["default"][4:] == ["localized"] * 2
     loc = make_localizer(tile, replay, "gps", cfg=PAPER_LOC)
     loc.process(FrameInput("0", 0.0, frames[0][2], (truth[0][0], truth[0][1], 3.0)))
-    assert loc._aged_fix(5.0) == pytest.approx((truth[0][0], truth[0][1], 3.0))  # the fix's own σ, not aged
+    assert loc.policy.aged_fix(loc.track, 5.0) == pytest.approx((truth[0][0], truth[0][1], 3.0))  # own σ, not aged
 
 
 def test_paper_gate_judges_the_filtered_position(world, tile):
