@@ -152,8 +152,9 @@ class LocalizerConfig:
     # not in the paper: where the query's feature network runs ('auto': onnxruntime where installed, else torch)
     feature_runtime: str = "auto"
     # not in the paper: extract frame t+1's features in a background thread while frame t is matched and posed
-    # (spotter.localize.run.PrefetchingExtractor; the features are the same either way)
-    prefetch_features: bool = False
+    # (spotter.localize.run.PrefetchingExtractor; the features are the same either way). On: faster end to end in 3
+    # of 4 interleaved pairs on 2 shared cores, load 7-16 (docs/bench/localize-runtime.json)
+    prefetch_features: bool = True
     # not numbered in the paper: verification threshold, what counts as "strongly matched" for the early
     # stop, the neighbour-agreement boost per agreeing candidate, RANSAC confidences, a cold-start pool size
     homography_reproj_px: float = 8.0
