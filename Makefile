@@ -24,7 +24,7 @@ demo: $(STAMP)
 
 # The default (and CI's) run: the whole suite, slow tests included (real multi-process Prefect/Dask builds,
 # fault injection, the 10 000-frame load test, end-to-end accuracy, the bench smoke suite): about 27 minutes
-# on 2 cores (a clean clone on 2026-12-16: 1591 s). `make test-fast` skips the tests marked slow.
+# on 2 cores (a clean clone on 2026-12-16: 1382 s). `make test-fast` skips the tests marked slow.
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
