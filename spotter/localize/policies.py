@@ -18,6 +18,7 @@ A policy keeps no state of its own: everything it changes is the track state (sp
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,7 +62,7 @@ class Gate:
         return self.reference is not None and float(np.linalg.norm(position - self.reference)) > self.threshold_m
 
 
-class ModePolicy:
+class ModePolicy(ABC):
     """The decisions of one mode over a TrackState; the rule both modes share (acquisition by two agreeing PnP
     positions) lives here."""
 
@@ -76,22 +77,23 @@ class ModePolicy:
         """The track state a run starts with; `start` is the GPS-free acquisition prior."""
         return TrackState.initial(self.cfg)
 
+    @abstractmethod
     def observe(self, state: TrackState, fin: FrameInput) -> FramePrior:
         """This frame's prior (after the track state recorded the frame's GPS fix and odometry)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def predict(self, state: TrackState, fin: FrameInput, prior: FramePrior, dt: float, dt_succ: float) -> None:
         """Kalman prediction of the filter (which exists) from the previous frame to this one."""
-        raise NotImplementedError
 
+    @abstractmethod
     def track_lost(self, state: TrackState, fin: FrameInput, dt_succ: float) -> bool:
         """After the prediction: whether the track is lost, in which case the filter is dropped here."""
-        raise NotImplementedError
 
+    @abstractmethod
     def window(self, state: TrackState, prior: FramePrior, t: float) -> SearchWindow | None:
         """This frame's search window; None when there is nothing to centre it on."""
-        raise NotImplementedError
 
+    @abstractmethod
     def gate(
         self,
         state: TrackState,
@@ -103,7 +105,6 @@ class ModePolicy:
     ) -> Gate:
         """The jump gate for this frame's PnP position; `prev` is the filter's position before this frame's
         prediction (None when there was no filter or it was dropped this frame)."""
-        raise NotImplementedError
 
     def rejected(self, state: TrackState, t: float, z: np.ndarray) -> bool:
         """The gate rejected PnP position `z`: whether that loses the track (then dropped here)."""
