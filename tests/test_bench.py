@@ -12,13 +12,16 @@ import numpy as np
 import pytest
 
 from spotter.bench.baselines import gps_only, odometry_only, umeyama_sim2
-from spotter.bench.gps_noise import recorded_noise, with_gps_sigma, with_recorded_gps_noise
+from spotter.bench.gps_noise import recorded_noise, sequence_head, with_gps_sigma, with_recorded_gps_noise
+from spotter.bench.methods import suite_methods
+from spotter.bench.runner import chosen_methods, run_settings
 from spotter.bench.stamps import read_stamp, settings_key, write_stamp
 from spotter.bench.suites import SUITES, get_suite
+from spotter.config import SpotterConfig
 from spotter.errors import InputError
 from spotter.geo import Projector
 from spotter.localize.engine import STAGES
-from spotter.localize.sequence import read_sequence
+from spotter.localize.sequence import read_ground_truth, read_sequence
 
 SCORE_KEYS = {
     "ape_mean",
@@ -211,6 +214,30 @@ def test_recorded_gps_noise_is_seeded_gaussian_noise_on_the_sequences_own_fixes(
         with_recorded_gps_noise(tmp_path / "src", tmp_path / "neg", -1.0, seed=7)
 
 
+def test_sequence_head_keeps_the_first_seconds_of_frames_and_truth(tmp_path):
+    _write_sequence(tmp_path / "src", _track(50))  # 50 frames at 5 FPS: t = 0.0 ... 9.8 s
+    head = sequence_head(tmp_path / "src", tmp_path / "head", 3.0)
+    assert (head / "frames").is_symlink()
+    frames, truth = read_sequence(head).frames, read_ground_truth(head / "gt.csv")
+    assert [f.frame for f in frames] == [g.frame for g in truth] == [str(k) for k in range(15)]  # t < 3 s
+    whole = (tmp_path / "src" / "frames.csv").read_text().splitlines()
+    assert (head / "frames.csv").read_text().splitlines() == whole[:16]  # header and the same rows, unchanged
+    with pytest.raises(InputError, match="^a sequence head must be > 0 s long, got 0$"):
+        sequence_head(tmp_path / "src", tmp_path / "zero", 0.0)
+
+
+def test_run_stamps_ignore_scheduling_only_settings_and_profiles_pick_methods():
+    cfg = SpotterConfig()
+    off = cfg.override({"localizer": {"prefetch_features": False}})
+    assert run_settings(off) == run_settings(cfg)  # the same features either way: earlier runs stay valid
+    assert run_settings(cfg.override({"localizer": {"min_pnp_inliers": 7}})) != run_settings(cfg)
+    methods = suite_methods(["xfeat", "sift"])
+    assert list(chosen_methods(methods, ["Spotter", "SpotterGPS"])) == ["SpotterGPS", "Spotter"]  # the suite's order
+    assert chosen_methods(methods, None) == methods
+    with pytest.raises(InputError, match="^unknown method 'Spotter GPS' in the suite's profile entry \\(choose from "):
+        chosen_methods(methods, ["Spotter GPS"])
+
+
 def test_bench_cli_refuses_bad_suite_and_out_in_one_line(run_cli, tmp_path):
     r = run_cli("bench", "--suite", "huge", "--out", tmp_path / "o")
     assert r.code == 2
@@ -296,9 +323,10 @@ def test_smoke_suite_end_to_end_and_reused(run_cli, tmp_path):
     assert data["per_set"]["helsinki-tiny"] == data["per_sequence"]["helsinki-tiny/seq_000"]
     assert data["per_set"]["helsinki-tiny"] == data["methods"]
     assert data["gps_ablation_per_set"]["30"]["helsinki-tiny"]["SpotterGPS"] == data["gps_ablation"]["30"]["SpotterGPS"]
-    # the paper profile beside them: its own database, every method, the same keys
+    # the paper profile beside them: its own database, the suite's methods for it, the same keys, on the first 4 s
     paper = data["paper_profile"]
     assert set(paper) == {
+        "seconds_per_sequence",
         "methods",
         "per_set",
         "per_sequence",
@@ -306,9 +334,20 @@ def test_smoke_suite_end_to_end_and_reused(run_cli, tmp_path):
         "gps_ablation_regenerated",
         "gps_ablation_per_set",
         "database",
+        "default_on_same_frames",
     }
-    assert set(paper["methods"]) == set(data["methods"])
+    assert set(paper["methods"]) == set(data["methods"]) - {"Odometry"} and paper["seconds_per_sequence"] == 4.0
     assert paper["gps_ablation"] == {} and paper["gps_ablation_regenerated"] == {}  # smoke: native sequences only
+    # 8 s at 5 FPS, the head: 20 of 40 frames; the default on those frames, and GPS only (which no profile changes,
+    # and is causal) scores the same on them in both profiles
+    same = paper.pop("default_on_same_frames")
+    assert data["methods"]["SpotterGPS"]["frames"] == 40 and paper["methods"]["SpotterGPS"]["frames"] == 20
+    assert set(same["methods"]) == set(paper["methods"]) and same["methods"]["Spotter"]["frames"] == 20
+    drop = ("fps", "ms_per_frame", "ms_per_stage", "start")
+    assert {k: v for k, v in same["methods"]["GPS only"].items() if k not in drop} == {
+        k: v for k, v in paper["methods"]["GPS only"].items() if k not in drop
+    }
+    assert same["per_set"]["helsinki-tiny"]["Spotter"] == same["methods"]["Spotter"]
     for s in paper["methods"].values():
         s.pop("start", None)
         _check_scores(s)
@@ -327,6 +366,7 @@ def test_smoke_suite_end_to_end_and_reused(run_cli, tmp_path):
     assert "Table III" in md and "Table IV" in md and "first GPS fix" in md and "× reference" in md
     assert "own recorded GPS" in md and "Table IV-b — GPS regenerated from the ground truth" in md
     assert "# Profile `paper`" in md and "Table III — overall accuracy and speed, profile paper" in md
+    assert "Run on the first 4 s of every sequence only" in md and "## Profile `default` on the same frames" in md
     assert "### Table III per sequence set (layout): mean APE (m) / R@5 m (%) / R@10 m (%)" in md
 
     catalog = out / "worlds" / "typical" / "db" / "helsinki-tiny-xfeat"

@@ -1,4 +1,4 @@
-"""The GPS-noise ablation's inputs: a sequence folder whose GPS columns carry more noise, in two protocols.
+"""Sequence variants for the benchmark: the GPS-noise ablation's inputs, in two protocols, and a sequence's head.
 
 - `with_recorded_gps_noise` (the paper's protocol, Section IV-E, the main table): zero-mean Gaussian noise of σ per
   axis added to each of the sequence's OWN recorded fixes (same fixes, same times; σ = 0 is the recorded GPS), and
@@ -7,8 +7,11 @@
 - `with_gps_sigma` (a second table, not the paper's protocol): the GPS regenerated from the ground truth with white
   noise σ (bias and multipath off, reported σ = the noise σ), which drops the recorded bias and multipath.
 
+- `sequence_head`: the first seconds of a sequence, for a profile too slow to run whole sequences (the localizer is
+  causal, so its output on the head is its output on those frames of the whole sequence).
+
 Frames are not re-rendered: the new folder links the original frames/ and copies camera.json and the ground
-truth; only frames.csv is rewritten (deterministic for a seed).
+truth; only frames.csv is rewritten (deterministic for a seed), and gt.csv for a head.
 """
 
 from __future__ import annotations
@@ -105,3 +108,23 @@ def with_gps_sigma(src: Path, dst: Path, sigma_m: float, seed: int, rate_hz: flo
         cells = (f"{lat[k]:.8f}", f"{lon[k]:.8f}", f"{reported:.2f}") if has[k] else ("", "", "")
         row.update(zip(GPS_COLUMNS, cells, strict=True))
     return _write_variant(src, dst, header, rows)
+
+
+def sequence_head(src: Path, dst: Path, seconds: float) -> Path:
+    """Write DST: SRC's frames with t < `seconds` (linked), its ground truth cut to the same frames."""
+    if seconds <= 0:
+        raise InputError(f"a sequence head must be > 0 s long, got {seconds:g}")
+    header, rows = _read_frames(src)
+    head = [r for r in rows if float(r["t"]) < seconds]
+    if not head:
+        raise InputError(f"{src / 'frames.csv'}: no frame in the first {seconds:g} s")
+    _write_variant(src, dst, header, head)
+    keep = {r["frame"].strip() for r in head}
+    with open(src / "gt.csv", newline="") as fh:
+        reader = csv.DictReader(fh)
+        gt_header, gt_rows = list(reader.fieldnames or []), [r for r in reader if r["frame"].strip() in keep]
+    with atomic_path(dst / "gt.csv") as tmp, open(tmp, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=gt_header)
+        w.writeheader()
+        w.writerows(gt_rows)
+    return dst

@@ -200,13 +200,20 @@ def _profile_lines(data: dict[str, Any], extra: dict[str, BenchState]) -> list[s
     lines: list[str] = []
     for name in extra:
         part = data[f"{name}_profile"]
-        lines += [
-            f"# Profile `{name}` (`--profile {name}`: results.json `{name}_profile`)",
-            "",
-            *_tables(part, data["machine"], f", profile {name}"),
-            "",
-            *_quality_lines(part["database"]),
-        ]
+        lines += [f"# Profile `{name}` (`--profile {name}`: results.json `{name}_profile`)", ""]
+        if "seconds_per_sequence" in part:
+            lines += [
+                f"Run on the first {part['seconds_per_sequence']:g} s of every sequence only (the suite's "
+                f"`profiles.{name}` entry), so its rows compare with the last table of this section, profile "
+                f"`{data['profile']}` on the same frames, not with the main tables above.",
+                "",
+            ]
+        lines += [*_tables(part, data["machine"], f", profile {name}"), "", *_quality_lines(part["database"])]
+        same = part.get(f"{data['profile']}_on_same_frames")
+        if same:
+            lines += [f"## Profile `{data['profile']}` on the same frames", "", f"| Method {SCORE_HEAD}"]
+            lines += [f"|---{SCORE_RULE}", *(f"| {n} {_score_cells(s)}" for n, s in same["methods"].items())]
+            lines += [_place_lines(same, f", profile {data['profile']} on the same frames")]
     return lines
 
 

@@ -18,13 +18,13 @@ import re
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 from spotter.bench.baselines import QueryDescriptors, describe_queries
-from spotter.bench.gps_noise import with_gps_sigma, with_recorded_gps_noise
+from spotter.bench.gps_noise import sequence_head, with_gps_sigma, with_recorded_gps_noise
 from spotter.bench.machine import REFERENCE, machine_info, reference_ms
 from spotter.bench.methods import MethodSpec, RunInputs, start_record, suite_methods
 from spotter.bench.scoring import pooled_scores
@@ -39,6 +39,10 @@ from spotter.localize.tilestore import TileStore, open_source
 from spotter.profiles import PROFILE_DEFAULT
 
 NATIVE = "native"  # the sequence as rendered (its own GPS model), as opposed to a σ variant
+# localizer settings that change how frames are scheduled, never a frame's result: left out of a run's stamp key, so
+# runs made before such a setting existed stay valid (spotter.localize.run.PrefetchingExtractor yields the same
+# features either way)
+SCHEDULING_ONLY = ("prefetch_features",)
 
 
 @dataclass(frozen=True)
@@ -235,9 +239,11 @@ def ensure_sequences(
     sigmas: list[float],
     log: Callable[[str], None],
     regenerated: list[float] | None = None,
+    head_seconds: float | None = None,
 ) -> list[SequenceRun]:
     """The rendered sequences of a set (rendered unless reusable), their variants with noise σ added to the recorded
-    GPS (`sigmas`, the paper's protocol) and with GPS regenerated from the truth (`regenerated`, default: none)."""
+    GPS (`sigmas`, the paper's protocol) and with GPS regenerated from the truth (`regenerated`, default: none).
+    With `head_seconds` each sequence's first seconds stand for it (`sequence_head`), with no σ variants."""
     from spotter.sim.city import SimCity
     from spotter.sim.sequences import QueryCamera, write_sequences
 
@@ -264,9 +270,17 @@ def ensure_sequences(
         write_stamp(folder, key)
     else:
         log(f"sequences {set_name}: reused")
+    if head_seconds and (sigmas or regenerated):
+        raise InputError(f"sequences {set_name}: a head of {head_seconds:g} s runs without GPS-σ variants")
     runs = []
     for i, seq_dir in enumerate(sorted(p for p in folder.glob("seq_*") if p.is_dir())):
         native_key = settings_key([key, seq_dir.name])
+        if head_seconds:
+            native_key = settings_key([key, seq_dir.name, "head", head_seconds])
+            seq_dir, name = folder / f"head-{head_seconds:g}s" / seq_dir.name, seq_dir.name
+            if read_stamp(seq_dir, native_key) is None:
+                sequence_head(folder / name, seq_dir, head_seconds)
+                write_stamp(seq_dir, native_key)
         runs.append(SequenceRun(set_name, seq_dir.name, NATIVE, seq_dir, native_key, seq_dir, native_key))
         for sigma in sigmas:
             dst = folder / noise_variant(sigma) / seq_dir.name
@@ -342,7 +356,7 @@ def run_method(
     csv = root / "runs" / slug(method.name) / run.set_name / run.seq_id / f"{run.variant}.csv"
     db_state = [db.key, db.built_at]  # a rebuilt or resumed database invalidates the runs against the old one
     key = settings_key(
-        {"method": method.name, "start": method.start, "db": db_state, "seq": run.key, "localizer": cfg.to_dict()}
+        {"method": method.name, "start": method.start, "db": db_state, "seq": run.key, "localizer": run_settings(cfg)}
     )
     if read_stamp(csv, key) is not None:
         _count(state, True)
@@ -358,6 +372,13 @@ def run_method(
     write_stamp(csv, key)
     _count(state, False)
     return csv
+
+
+def run_settings(cfg: SpotterConfig) -> dict[str, Any]:
+    """The settings a run's stamp is keyed on: the whole configuration but the scheduling-only localizer fields."""
+    d = cfg.to_dict()
+    d["localizer"] = {k: v for k, v in d["localizer"].items() if k not in SCHEDULING_ONLY}
+    return d
 
 
 def available_backends(backends: list[str], notes: list[str]) -> list[str]:
@@ -402,10 +423,12 @@ def run_suite(
     machine = machine_info()
     machine["reference"], machine["reference_ms"] = REFERENCE, reference_ms()
     state = BenchState(suite_name, suite, out, machine, world, profile, root)
-    backends = available_backends(list(suite["backends"]), state.notes)
-    state.methods = suite_methods(backends)
+    own = profile_settings(suite, profile)
+    backends = available_backends(list(own.get("backends") or suite["backends"]), state.notes)
+    state.methods = chosen_methods(suite_methods(backends), own.get("methods"))
     sigmas, regenerated = suite_sigmas(suite, profile)
-    extra = profile_settings(suite, profile).get("build") or {}
+    extra = own.get("build") or {}
+    head = own.get("seconds")
     cities: dict[str, tuple[Path, str]] = {}
     dbs: dict[tuple[str, str], Database] = {}
     for name, spec in suite["cities"].items():
@@ -423,7 +446,7 @@ def run_suite(
     for set_name, spec in suite["sequences"].items():
         city = spec["city"]
         truth = truth_key(suite["cities"][city])
-        runs = ensure_sequences(out, set_name, spec, cities[city][0], truth, sigmas, log, regenerated)
+        runs = ensure_sequences(out, set_name, spec, cities[city][0], truth, sigmas, log, regenerated, head)
         state.sequences += runs
         coarse = noise_variant(max(sigmas)) if sigmas else None
         memos: dict[tuple[str, str], FrameMemo] = {}
@@ -438,6 +461,17 @@ def run_suite(
                 state.runs.setdefault((method.name, run.variant), []).append((csv, run.folder / "gt.csv"))
     state.wall_seconds = time.perf_counter() - tic
     return state
+
+
+def chosen_methods(methods: dict[str, MethodSpec], names: list[str] | None) -> dict[str, MethodSpec]:
+    """The methods a profile runs: all of them, or those its suite entry names (`methods`), in the suite's order."""
+    if names is None:
+        return methods
+    unknown = [n for n in names if n not in methods]
+    if unknown:
+        choices = ", ".join(methods)
+        raise InputError(f"unknown method '{unknown[0]}' in the suite's profile entry (choose from {choices})")
+    return {n: m for n, m in methods.items() if n in names}
 
 
 def profile_settings(suite: dict[str, Any], profile: str) -> dict[str, Any]:
@@ -567,7 +601,9 @@ def profile_results(state: BenchState) -> dict[str, Any]:
     them)."""
     main_backend = next(iter(state.methods.values())).backend
     sigmas, _ = suite_sigmas(state.suite, state.profile)
+    head = profile_settings(state.suite, state.profile).get("seconds")
     return {
+        **({"seconds_per_sequence": head} if head else {}),
         "methods": method_scores(state, NATIVE),
         "per_set": scores_by(state, NATIVE, "set"),
         "per_sequence": scores_by(state, NATIVE, "sequence"),
@@ -586,3 +622,17 @@ def side_results(state: BenchState) -> dict[str, Any]:
         "per_sequence": scores_by(state, NATIVE, "sequence"),
         "database": database_summary(state.databases, state.cities),
     }
+
+
+def on_frames_of(state: BenchState, frames: BenchState) -> dict[str, Any]:
+    """`state`'s native runs of the methods `frames` also ran, scored on the ground-truth frames of `frames`' native
+    runs: a like-for-like comparison with a profile that runs only the heads of the sequences (results.json
+    `<profile>_profile.default_on_same_frames`)."""
+    gts = {run_place(csv): gt for (_, variant), runs in frames.runs.items() if variant == NATIVE for csv, gt in runs}
+    runs = {
+        (name, NATIVE): [(csv, gts[run_place(csv)]) for csv, _ in pairs if run_place(csv) in gts]
+        for (name, variant), pairs in state.runs.items()
+        if variant == NATIVE and name in frames.methods
+    }
+    same = replace(state, runs=runs, methods={n: m for n, m in state.methods.items() if n in frames.methods})
+    return {"methods": method_scores(same, NATIVE), "per_set": scores_by(same, NATIVE, "set")}

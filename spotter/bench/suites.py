@@ -12,7 +12,8 @@ A suite dict has
 - `profiles`: per named configuration other than `default` (`spotter.profiles`; `spotter bench` runs `paper` beside
   `default`), `build` overrides of its databases on top of the cities' and its own `sigmas` / `regenerated_sigmas`
   (LightGlue against up to 10 000 database keypoints costs seconds per frame on two cores, so the small suites
-  run the paper profile on fewer variants);
+  run the paper profile on fewer variants), and optionally `backends`, `methods` (names of `suite_methods`) and
+  `seconds` (run every sequence's first seconds only, without σ variants) in place of the suite's;
 - `workers`: Dask worker processes of each database build;
 - `worlds`: map and street-view pose error levels (`spotter.sim` map-error levels) the databases are built in;
   the first is the main world (every method, backend and σ), the others run SpotterGPS and Spotter on the
@@ -68,9 +69,16 @@ SUITES: dict[str, dict[str, Any]] = {
         "workers": 1,
         "worlds": ["typical"],
         # the tiny database (TINY_BUILD: 512 keypoints, VLAD-8) for the paper profile too, 256 query keypoints
-        # (LightGlue costs about N x M), native sequences only: a test of the paths, not of the paper's numbers
+        # (LightGlue costs about N x M), the first 4 s of the native sequence, as the paper suite runs it: a test of
+        # the paths, not of the paper's numbers; not Odometry, whose alignment to the truth uses the whole sequence
         "profiles": {
-            "paper": {"build": {"features": {"query_max_keypoints": 256}}, "sigmas": [], "regenerated_sigmas": []}
+            "paper": {
+                "build": {"features": {"query_max_keypoints": 256}},
+                "sigmas": [],
+                "regenerated_sigmas": [],
+                "methods": ["SpotterGPS", "Spotter", "Spotter (kidnapped)", "GPS only", "AnyLocGPS", "AnyLoc"],
+                "seconds": 4.0,
+            }
         },
     },
     "quick": {
@@ -134,9 +142,20 @@ SUITES: dict[str, dict[str, Any]] = {
         "sigmas": SIGMAS,
         "workers": 2,
         "worlds": ["typical", "none", "poor"],
-        # every method on the native sequences; its σ tables would add about 18 000 LightGlue frames per GPS method
-        # (seconds each on two cores: README "Profiles: default vs paper"), so they are left out here
-        "profiles": {"paper": {"sigmas": [], "regenerated_sigmas": []}},
+        # LighterGlue against up to 10 000 database keypoints costs about 1.3 s per frame on two cores (README
+        # "Profiles: default vs paper"): the whole native sequences would be about 11 000 such frames (4 h), its σ
+        # tables 18 000 more per GPS method. So the paper profile runs the paper's own methods (no kidnapped start,
+        # whose cold start matches ten candidates a frame) and the retrieval baselines on the first 30 s of every
+        # sequence, on its xfeat database only; results.json sets the default's scores on the same frames beside it
+        "profiles": {
+            "paper": {
+                "sigmas": [],
+                "regenerated_sigmas": [],
+                "backends": ["xfeat"],
+                "methods": ["SpotterGPS", "Spotter", "AnyLocGPS", "AnyLoc"],
+                "seconds": 30.0,
+            }
+        },
     },
 }
 

@@ -77,7 +77,7 @@ def bench(
     """Build databases, run every method on simulated sequences and write the paper's tables."""
     from spotter.bench.plots import write_plots
     from spotter.bench.report import write_report
-    from spotter.bench.runner import profile_results, results, run_suite, side_results
+    from spotter.bench.runner import on_frames_of, profile_results, results, run_suite, side_results
     from spotter.bench.suites import get_suite, side_world
 
     definition = get_suite(suite, world)
@@ -100,6 +100,8 @@ def bench(
     for name in beside:
         extra[name] = run_suite(suite, definition, out, _catalog_ops(), log, main, name)
         data[f"{name}_profile"] = profile_results(extra[name])
+        if "seconds_per_sequence" in data[f"{name}_profile"]:
+            data[f"{name}_profile"][f"{first}_on_same_frames"] = on_frames_of(state, extra[name])
     plots = write_plots(state, data)
     js, md = write_report(state, data, plots, extra)
     print(f"suite '{suite}' done in {time.perf_counter() - t0:.0f} s: wrote {js}, {md} and {len(plots)} plots")
