@@ -347,7 +347,9 @@ def test_smoke_suite_end_to_end_and_reused(run_cli, tmp_path):
     assert {k: v for k, v in same["methods"]["GPS only"].items() if k not in drop} == {
         k: v for k, v in paper["methods"]["GPS only"].items() if k not in drop
     }
-    assert same["per_set"]["helsinki-tiny"]["Spotter"] == same["methods"]["Spotter"]
+    assert same["per_set"]["helsinki-tiny"]["Spotter"] == {
+        k: v for k, v in same["methods"]["Spotter"].items() if k != "start"
+    }
     for s in paper["methods"].values():
         s.pop("start", None)
         _check_scores(s)
