@@ -83,6 +83,14 @@ class LiftConfig:
     neighbour_radius_m: float = 40.0
     min_baseline_m: float = 0.5
     max_neighbours: int = 4
+    # not in the paper: register the map onto the street-view poses before masking and raycasting (the tile's panos
+    # against the mapped road centrelines, `spotter.vision.lift.registration`); fewer capture runs than
+    # register_min_runs, or under register_min_axis_runs of them across the weakest direction: no correction
+    register_map: bool = False
+    register_min_runs: int = 3
+    register_min_axis_runs: float = 0.5
+    register_prior_sigma_m: float = 1.5  # per-axis σ of OSM's local offset (published: 1-4 m)
+    register_noise_sigma_m: float = 1.5  # σ of a capture run's offset across its road (street-view pose error)
     # mask 'langsam': GroundingDINO finds the prompt's boxes, SAM segments them (transformers model folders,
     # written by save_pretrained; the `models` extra)
     langsam_detector: str = ""

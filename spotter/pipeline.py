@@ -1,4 +1,5 @@
-"""Per-tile database build, pure library code: fetch -> mask -> extract -> lift -> filter -> describe -> TileData.
+"""Per-tile database build, pure library code: fetch -> register the map -> mask -> extract -> lift -> filter ->
+describe -> TileData.
 
 Prefect tasks wrap `build_tile` (one tile = one unit of work) and `train_codebook` (once per region).
 A viewpoint that cannot be fetched is recorded with its reason and the tile goes on without it.
@@ -27,6 +28,7 @@ from spotter.vision.globaldesc import VladCodebook, get_global
 from spotter.vision.globaldesc.base import GlobalDescriptor
 from spotter.vision.lift import Lifted, LiftView, WallIndex, get_lifter
 from spotter.vision.lift.neighbours import select_neighbours
+from spotter.vision.lift.registration import register_crops, registration_params
 from spotter.vision.masks import FacadeMasker, get_masker
 from spotter.vision.matching import PairMatchCache
 from spotter.weights import weights_identity
@@ -156,25 +158,30 @@ def build_tile(
     extractor = extractor or default_extractor(run)
     matcher = matcher or default_matcher(run)
     options = config_mask_options(run) if mask_options is None else mask_options
-    masker: FacadeMasker = get_masker(lc.mask, walls, lc.max_depth_m, **options)
-    lifter = get_lifter(lc.depth, run, walls, matcher, **(lift_options or {}))
     describer = global_describer(run, codebook)
     clock = _Clock()
     counts = dict.fromkeys(("requested", "fetched", "failed", "extracted", "lifted", "facade", "consistent"), 0)
     counts["requested"] = len(viewpoints)
 
     failures: list[ViewpointFailure] = []
-    views: list[LiftView] = []
-    to_describe: list[Features] = []
+    crops: list[Crop] = []
     t = time.perf_counter()
     for vp in viewpoints:
         try:
-            crop = provider.fetch(vp)
+            crops.append(provider.fetch(vp))
         except FetchError as exc:
             failures.append(ViewpointFailure(vp.id, exc.reason, exc.detail))
-            t = clock.add("fetch", t)
-            continue
         t = clock.add("fetch", t)
+    registration = None
+    if map is not None and walls is not None and lc.register_map:  # mask, lifter and filters see one map
+        registration = register_crops(crops, map, registration_params(lc))
+        walls = walls.shifted(registration.shift)
+        t = clock.add("lift", t)
+    masker: FacadeMasker = get_masker(lc.mask, walls, lc.max_depth_m, **options)
+    lifter = get_lifter(lc.depth, run, walls, matcher, **(lift_options or {}))
+    views: list[LiftView] = []
+    to_describe: list[Features] = []
+    for crop in crops:
         mask = masker.mask(crop)
         t = clock.add("mask", t)
         feats, describe = extract_view(extractor, crop.image, mask, run)
@@ -239,6 +246,7 @@ def build_tile(
         "built_at": datetime.now(UTC).isoformat(timespec="seconds"),
         "counts": dict(counts),
         "failures": [{"viewpoint": f.viewpoint_id, "reason": f.reason, "detail": f.detail} for f in failures],
+        **({"map_registration": registration.to_dict()} if registration is not None else {}),
     }
     return TileBuildResult(tile, failures, counts, clock.seconds, clock.cpu)
 

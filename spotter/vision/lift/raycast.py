@@ -48,6 +48,12 @@ class WallIndex:
         """Index the walls of a map."""
         return cls(map_data.walls())
 
+    def shifted(self, shift: np.ndarray) -> WallIndex:
+        """The same walls translated by a ground shift (east, north): the map registered onto the imagery."""
+        d = np.asarray(shift, dtype=np.float64).reshape(2)
+        w = self.walls
+        return WallIndex(Walls(w.p0 + d, w.p1 + d, w.height, w.building))
+
     def near(self, xy: np.ndarray, radius: float) -> np.ndarray:
         """Indices of walls whose segment passes within `radius` metres of the ground point xy."""
         if len(self.walls) == 0:
