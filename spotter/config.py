@@ -143,7 +143,10 @@ class LocalizerConfig:
     min_pnp_inliers: int = 20
     sigma_p0_m: float = 20.0
     v_max_mps: float = 2.5
-    sigma_q_odo_m: float = 0.5
+    # not the paper's 0.5 m: the odometry's step error is centimetres (the odometry baseline ends within 0.31 m mean
+    # APE of the ground truth in the paper suite), and at 0.5 m per frame the filter forgot the odometry within a
+    # second and followed every noisy fix (docs/bench/localize-honest.json)
+    sigma_q_odo_m: float = 0.2
     procrustes_pairs: int = 5
     procrustes_min_span_m: float = 5.0
     # not in the paper (which fits R_odo once from the first pairs, then freezes it; 0 here): refit R_odo on every
@@ -154,6 +157,10 @@ class LocalizerConfig:
     sigma_r_scale: float = 3.0
     sigma_r_min_m: float = 2.0
     sigma_r_max_m: float = 50.0
+    # not in the paper: σ_r is at least σ_r_min · N_ref / N_inliers. The paper's 3·RMSE/√N sits at its 2 m floor on
+    # nearly every frame, while in the typical world PnP from 20-25 inliers was off by a median 8.6 m and from 100+
+    # by 2.1 m (docs/bench/localize-honest.json); 0: the paper's σ_r alone
+    sigma_r_ref_inliers: int = 60
     gate_margin_m: float = 22.0
     gate_speed_factor: float = 1.5
     tile_cache_size: int = 9
@@ -220,6 +227,17 @@ class LocalizerConfig:
     gate_on_filtered: bool = False
     # GPS mode: τ takes the tighter of σ_GPS and the filter's own σ (not in the paper; False: σ_GPS, the paper's)
     gate_filter_sigma: bool = True
+    # GPS mode (not in the paper, whose SpotterGPS filter sees PnP positions only and predicts from the GPS heading):
+    # predict along the aligned odometry when the frame has it, and fuse each frame's own GPS fix into the filter as
+    # a measurement of σ = `gps_update_sigma_scale` × its reported σ, so a run of frames without a PnP position
+    # does not drift away from a good fix (docs/bench/localize-honest.json)
+    gps_odometry_prediction: bool = True
+    gps_update: bool = True
+    gps_update_sigma_scale: float = 1.0
+    # both modes (not in the paper): a PnP position (or, SpotterGPS, a GPS fix) whose innovation d from the predicted
+    # filter exceeds k·s (s² = σ_KF² + σ², per axis) is fused with its σ grown by d / (k·s) (a Huber weight), so a
+    # look-alike facade or a multipath fix tens of metres off does not drag the filter (0: every σ as it is)
+    innovation_huber_k: float = 3.0
 
 
 @dataclass(frozen=True)

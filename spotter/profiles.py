@@ -76,6 +76,11 @@ PAPER: dict[str, Any] = {
         "gate_on_filtered": True,
         "gate_filter_sigma": False,
         "odometry_window_m": 0.0,  # R_odo fitted once from the first pairs, then frozen
+        "gps_odometry_prediction": False,  # SpotterGPS predicts from the GPS heading (or a random walk)
+        "gps_update": False,  # SpotterGPS's filter takes PnP positions only
+        "sigma_r_ref_inliers": 0,  # σ_r = clip(3·RMSE/√N, 2, 50) alone
+        "innovation_huber_k": 0.0,  # every measurement with its σ, however far off
+        "sigma_q_odo_m": 0.5,  # the odometry prediction's process noise (III-B3)
     },
 }
 

@@ -17,6 +17,7 @@ from spotter.localize.kalman import (
     fallback_process_sigma,
     measurement_sigma,
     procrustes_rotation,
+    robust_sigma,
 )
 from spotter.localize.output import heading_quaternion
 from spotter.localize.pose import solve_pnp, unique_correspondences
@@ -73,10 +74,21 @@ def test_gate_free_mode():
 
 
 def test_sigma_r_formula_and_clipping():
-    assert measurement_sigma(CFG, 10.0, 4) == pytest.approx(15.0)  # 3·10/√4
-    assert measurement_sigma(CFG, 2.0, 100) == pytest.approx(2.0)  # 0.6 -> floor 2
-    assert measurement_sigma(CFG, 100.0, 1) == pytest.approx(50.0)  # 300 -> ceiling 50
-    assert measurement_sigma(CFG, 7.0, 9) == pytest.approx(7.0)
+    paper = dataclasses.replace(CFG, sigma_r_ref_inliers=0)
+    assert measurement_sigma(paper, 10.0, 4) == pytest.approx(15.0)  # 3·10/√4
+    assert measurement_sigma(paper, 2.0, 100) == pytest.approx(2.0)  # 0.6 -> floor 2
+    assert measurement_sigma(paper, 100.0, 1) == pytest.approx(50.0)  # 300 -> ceiling 50
+    assert measurement_sigma(paper, 7.0, 9) == pytest.approx(7.0)
+    assert measurement_sigma(paper, 2.0, 20) == pytest.approx(2.0)  # 1.34 -> floor 2
+
+
+def test_sigma_r_grows_as_the_inliers_fall_below_the_reference_count():
+    assert CFG.sigma_r_ref_inliers == 60
+    assert measurement_sigma(CFG, 2.0, 20) == pytest.approx(6.0)  # 2 · 60 / 20 beats 3·2/√20 = 1.34
+    assert measurement_sigma(CFG, 2.0, 40) == pytest.approx(3.0)  # 2 · 60 / 40
+    assert measurement_sigma(CFG, 2.0, 120) == pytest.approx(2.0)  # 1.0 -> floor 2
+    assert measurement_sigma(CFG, 40.0, 25) == pytest.approx(24.0)  # 3·40/√25 = 24 beats 2 · 60 / 25 = 4.8
+    assert measurement_sigma(CFG, 2.0, 1) == pytest.approx(50.0)  # 120 -> ceiling 50
 
 
 def test_fallback_process_noise():
@@ -288,3 +300,11 @@ def test_gps_consistency_threshold_and_divergence():
     for k in range(3, 14):  # the window keeps 10 s: the old offsets age out
         far.add(float(k), np.array([120.0, 0.0]), np.array([120.0, 0.0]), 30.0)
     assert len(far.offsets) == 11 and not far.diverged()
+
+
+def test_robust_sigma_grows_sigma_r_beyond_k_standard_deviations_by_hand():
+    kf = KalmanFilter2D(np.zeros(2), 3.0)  # σ_KF 3, σ_r 4: s = 5, k = 3: the threshold is 15 m
+    cfg = dataclasses.replace(LocalizerConfig(), innovation_huber_k=3.0)
+    assert robust_sigma(cfg, kf, np.array([0.0, 30.0]), 4.0) == pytest.approx(8.0)  # 4 · 30 / 15
+    assert robust_sigma(cfg, kf, np.array([9.0, 12.0]), 4.0) == pytest.approx(4.0)  # 15 m: not beyond
+    assert robust_sigma(LocalizerConfig(innovation_huber_k=0.0), kf, np.array([0.0, 300.0]), 4.0) == 4.0

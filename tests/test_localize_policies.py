@@ -256,9 +256,9 @@ def test_free_prediction_by_hand():
     aligned(state)
     state.kf = KalmanFilter2D(np.zeros(2), 2.0)
     policy.predict(state, frame(1.0, odo=(2.0, 0.0)), prior_of(None), 0.2, 0.2)
-    assert state.kf.x == pytest.approx([0.0, 2.0]) and state.kf.P[0, 0] == pytest.approx(4.0 + 0.5**2)
+    assert state.kf.x == pytest.approx([0.0, 2.0]) and state.kf.P[0, 0] == pytest.approx(4.0 + 0.2**2)
     policy.predict(state, frame(1.2), prior_of(None), 0.2, 0.8)  # no odometry: σ_q = 2.5·√(0.8·0.2) = 1 m
-    assert state.kf.x == pytest.approx([0.0, 2.0]) and state.kf.P[0, 0] == pytest.approx(4.25 + 1.0)
+    assert state.kf.x == pytest.approx([0.0, 2.0]) and state.kf.P[0, 0] == pytest.approx(4.04 + 1.0)
 
 
 def tracking_state(t_success: float = 0.0) -> TrackState:
@@ -319,3 +319,50 @@ def test_free_lost_track_widens_with_time_since_the_loss():
         assert w.radius_m == pytest.approx(38.0 + 3 * sigma + growth)
         assert w.gate_m == pytest.approx(3 * sigma + growth + 22.0)
     assert math.isclose(state.acquire.t, 10.0)
+
+
+# ---- SpotterGPS: odometry prediction and the GPS fix as a measurement -------------------------------------------
+
+
+def test_gps_prediction_follows_the_aligned_odometry_when_the_frame_has_it():
+    policy, state = GpsPolicy(CFG), TrackState.initial(CFG)
+    aligned(state)  # odometry-east is UTM-north
+    state.kf = KalmanFilter2D(np.zeros(2), 2.0)
+    east = prior_of(None, GpsMotion(90.0, 1.0))  # a trusted GPS heading due east: the odometry wins over it
+    policy.predict(state, frame(1.0, odo=(0.3, 0.0)), east, 0.2, 0.2)
+    assert state.kf.x == pytest.approx([0.0, 0.3]) and state.kf.P[0, 0] == pytest.approx(4.0 + 0.2**2)
+    policy.predict(state, frame(1.2), east, 0.2, 0.2)  # a frame without odometry: the GPS heading, σ_q = v_max·Δt
+    assert state.kf.x == pytest.approx([0.2, 0.3]) and state.kf.P[0, 0] == pytest.approx(4.0 + 0.04 + 0.25)
+    paper = GpsPolicy(dataclasses.replace(CFG, gps_odometry_prediction=False))
+    paper.predict(state, frame(1.4, odo=(0.3, 0.0)), east, 0.2, 0.2)
+    assert state.kf.x == pytest.approx([0.4, 0.3])
+
+
+def test_gps_prediction_without_an_alignment_keeps_the_gps_heading():
+    policy, state = GpsPolicy(CFG), TrackState.initial(CFG)
+    state.kf = KalmanFilter2D(np.zeros(2), 2.0)
+    policy.predict(state, frame(1.0, odo=(0.3, 0.0)), prior_of(None, GpsMotion(0.0, 1.0)), 0.2, 0.2)
+    assert state.kf.x == pytest.approx([0.0, 0.2])
+
+
+def test_gps_fix_of_the_frame_is_fused_into_the_filter():
+    plain = dataclasses.replace(CFG, innovation_huber_k=0.0)
+    state = TrackState.initial(plain)
+    state.kf = KalmanFilter2D(np.zeros(2), 2.0)  # P = 4 I
+    GpsPolicy(plain).measure(state, frame(1.0, gps=(10.0, 0.0, 2.0)))  # gain 4 / (4 + 4) = 0.5
+    assert state.kf.x == pytest.approx([5.0, 0.0]) and state.kf.P[0, 0] == pytest.approx(2.0)
+    scaled = GpsPolicy(dataclasses.replace(plain, gps_update_sigma_scale=1.5))  # σ 3: gain 2 / (2 + 9)
+    scaled.measure(state, frame(1.2, gps=(16.0, 0.0, 2.0)))
+    assert state.kf.x == pytest.approx([5.0 + 11.0 * 2.0 / 11.0, 0.0]) and state.kf.P[0, 0] == pytest.approx(18 / 11)
+    before = state.kf.x.copy()
+    GpsPolicy(CFG).measure(state, frame(1.4))  # no fix of its own: nothing is fused
+    GpsPolicy(dataclasses.replace(CFG, gps_update=False)).measure(state, frame(1.6, gps=(0.0, 0.0, 2.0)))
+    FreePolicy(CFG).measure(state, frame(1.8, gps=(0.0, 0.0, 2.0)))  # GPS-free never reads a fix
+    assert state.kf.x.tolist() == before.tolist()
+
+
+def test_gps_fix_far_off_the_filter_is_down_weighted():
+    state = TrackState.initial(CFG)
+    state.kf = KalmanFilter2D(np.zeros(2), 4.0)  # P = 16 I; fix σ 3: s = 5, beyond k·s = 15 m σ grows
+    GpsPolicy(CFG).measure(state, frame(1.0, gps=(60.0, 0.0, 3.0)))  # σ 3 · 60 / 15 = 12: gain 16 / (16 + 144)
+    assert state.kf.x == pytest.approx([6.0, 0.0]) and state.kf.P[0, 0] == pytest.approx(16 * 144 / 160)

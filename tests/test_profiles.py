@@ -43,6 +43,11 @@ EXPECTED_PAPER = {
         "gate_on_filtered": True,
         "gate_filter_sigma": False,
         "odometry_window_m": 0.0,
+        "gps_odometry_prediction": False,
+        "gps_update": False,
+        "sigma_r_ref_inliers": 0,
+        "innovation_huber_k": 0.0,
+        "sigma_q_odo_m": 0.5,
     },
 }
 

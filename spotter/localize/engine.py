@@ -35,7 +35,7 @@ from spotter.errors import InputError
 from spotter.localize import retrieval, verify
 from spotter.localize.frames import FrameInput, FrameResult
 from spotter.localize.globalindex import GlobalIndex
-from spotter.localize.kalman import KalmanFilter2D, OdometryAligner, measurement_sigma
+from spotter.localize.kalman import KalmanFilter2D, OdometryAligner, measurement_sigma, robust_sigma
 from spotter.localize.memo import FrameMemo
 from spotter.localize.policies import POLICIES, FramePrior, fuse_gaussians, policy_for
 from spotter.localize.pose import PnpResult, solve_pnp, unique_correspondences
@@ -136,6 +136,8 @@ class Localizer:
             policy.predict(st, fin, prior, dt, dt_succ)
             if policy.track_lost(st, fin, dt_succ):
                 prev = None
+            else:
+                policy.measure(st, fin)
         window = policy.window(st, prior, fin.t)
         ms["filter"] += _ms(tic)
 
@@ -159,6 +161,8 @@ class Localizer:
         pnp = attempt.pnp
         z = np.array([pnp.easting, pnp.northing])
         sigma_r = measurement_sigma(self.cfg, pnp.rmse_px, pnp.inliers)
+        if st.kf is not None:
+            sigma_r = robust_sigma(self.cfg, st.kf, z, sigma_r)
         gate = policy.gate(st, prior, prev, dt, dt_succ, window)
         post = st.kf.updated(z, sigma_r) if st.kf is not None else None
         # the paper gates the filtered position ĝ_t⁺ (`gate_on_filtered`); this project the raw PnP position

@@ -16,9 +16,23 @@ from spotter.config import LocalizerConfig
 
 
 def measurement_sigma(cfg: LocalizerConfig, rmse_px: float, n_inliers: int) -> float:
-    """σ_r in metres from PnP quality: clip(3·RMSE_px / √N_inliers, 2, 50)."""
+    """σ_r in metres from PnP quality: clip(3·RMSE_px / √N_inliers, 2, 50), at least 2 m · N_ref / N_inliers with
+    `sigma_r_ref_inliers` N_ref > 0."""
     raw = cfg.sigma_r_scale * rmse_px / math.sqrt(max(n_inliers, 1))
+    if cfg.sigma_r_ref_inliers > 0:
+        raw = max(raw, cfg.sigma_r_min_m * cfg.sigma_r_ref_inliers / max(n_inliers, 1))
     return float(np.clip(raw, cfg.sigma_r_min_m, cfg.sigma_r_max_m))
+
+
+def robust_sigma(cfg: LocalizerConfig, kf: KalmanFilter2D, z: np.ndarray, sigma_r_m: float) -> float:
+    """σ_r grown by d / (k·s) when the innovation d = ‖z − x⁻‖ exceeds k·s, s² = σ_KF² + σ_r² (Huber weight,
+    k = `innovation_huber_k`; 0 or a smaller innovation: σ_r unchanged)."""
+    k = cfg.innovation_huber_k
+    if k <= 0:
+        return sigma_r_m
+    s = math.sqrt(kf.sigma_m**2 + sigma_r_m**2)
+    d = float(np.linalg.norm(np.asarray(z, float) - kf.x))
+    return sigma_r_m * d / (k * s) if d > k * s else sigma_r_m
 
 
 def fallback_process_sigma(cfg: LocalizerConfig, dt_success: float, dt: float) -> float:

@@ -25,7 +25,7 @@ import numpy as np
 
 from spotter.config import LocalizerConfig
 from spotter.localize.frames import FrameInput
-from spotter.localize.kalman import fallback_process_sigma
+from spotter.localize.kalman import fallback_process_sigma, robust_sigma
 from spotter.localize.priors import (
     AcquisitionPrior,
     GpsMotion,
@@ -90,6 +90,10 @@ class ModePolicy(ABC):
         """After the prediction: whether the track is lost, in which case the filter is dropped here."""
 
     @abstractmethod
+    def measure(self, state: TrackState, fin: FrameInput) -> None:
+        """After the prediction and the lost-track check, with a filter: fuse the frame's non-visual measurements."""
+
+    @abstractmethod
     def window(self, state: TrackState, prior: FramePrior, t: float) -> SearchWindow | None:
         """This frame's search window; None when there is nothing to centre it on."""
 
@@ -132,10 +136,11 @@ class GpsPolicy(ModePolicy):
 
     Window: 15·λ + σ around the fix fused with the filter (`fuse_gps_prior`), else the fix, else (a frame without a
     fix once the filter holds) the filter. Until the filter exists a frame without a fix uses the latest fix, its σ
-    grown by v_max·age. Prediction: along the trusted GPS heading, else the recent PnP track (`track_prediction`),
-    else a random walk of v_max·Δt. Gate: τ = min(σ_GPS, σ_KF) + min(1.5·v, v_max)·Δt + 22 m from the filter's
-    position (from the fix before the filter exists). Lost track: the fixes persistently disown the filter
-    (GpsConsistency); the filter is dropped and the search restarts at λ_init.
+    grown by v_max·age. Prediction: the aligned odometry (`gps_odometry_prediction`), else along the trusted GPS
+    heading, else the recent PnP track (`track_prediction`), else a random walk of v_max·Δt. Measurements: the PnP
+    position, and each frame's own fix (`gps_update`). Gate: τ = min(σ_GPS, σ_KF) + min(1.5·v, v_max)·Δt + 22 m from
+    the filter's position (from the fix before the filter exists). Lost track: the fixes persistently disown the
+    filter (GpsConsistency); the filter is dropped and the search restarts at λ_init.
     """
 
     name = "gps"
@@ -171,7 +176,12 @@ class GpsPolicy(ModePolicy):
         return state.pnp_motion.estimate()
 
     def predict(self, state: TrackState, fin: FrameInput, prior: FramePrior, dt: float, dt_succ: float) -> None:
-        """σ_q = v_max·Δt, displaced by speed (at most v_max) × Δt along the prediction motion's heading."""
+        """The aligned odometry step (σ_q `sigma_q_odo_m`) with `gps_odometry_prediction`; else σ_q = v_max·Δt,
+        displaced by speed (at most v_max) × Δt along the prediction motion's heading."""
+        step = state.aligner.to_world(*fin.odo) if fin.odo is not None and self.cfg.gps_odometry_prediction else None
+        if step is not None:
+            state.kf.predict(self.cfg.sigma_q_odo_m, step)
+            return
         motion = self.prediction_motion(state, fin.t, prior.motion)
         sigma_q = self.cfg.v_max_mps * dt
         disp = None
@@ -196,6 +206,16 @@ class GpsPolicy(ModePolicy):
         state.pnp_motion.clear()
         state.radius.reset()
         return True
+
+    def measure(self, state: TrackState, fin: FrameInput) -> None:
+        """With `gps_update`: the frame's own fix is a measurement of the filter, σ = `gps_update_sigma_scale` × the
+        fix's σ, down-weighted like a PnP position when it lies far off (`robust_sigma`: a multipath jump); a held or
+        aged fix is not (it was fused when it arrived)."""
+        if fin.gps is None or not self.cfg.gps_update:
+            return
+        z = np.array(fin.gps[:2])
+        sigma = robust_sigma(self.cfg, state.kf, z, self.cfg.gps_update_sigma_scale * fin.gps[2])
+        state.kf.commit(*state.kf.updated(z, sigma))
 
     def window(self, state: TrackState, prior: FramePrior, t: float) -> SearchWindow | None:
         """A disc of 15·λ + σ around the fix (fused with the filter), the fix, or the filter."""
@@ -266,6 +286,9 @@ class FreePolicy(ModePolicy):
             state.kf.predict(self.cfg.sigma_q_odo_m, disp)
         else:
             state.kf.predict(fallback_process_sigma(self.cfg, dt_succ, dt))
+
+    def measure(self, state: TrackState, fin: FrameInput) -> None:
+        """No measurement besides the PnP position (the odometry is the prediction)."""
 
     def track_lost(self, state: TrackState, fin: FrameInput, dt_succ: float) -> bool:
         """Lost after more than `lost_after_s` without a success (never with 0)."""
