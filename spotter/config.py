@@ -85,8 +85,9 @@ class LiftConfig:
     max_neighbours: int = 4
     # not in the paper: register the map onto the street-view poses before masking and raycasting (the tile's panos
     # against the mapped road centrelines, `spotter.vision.lift.registration`); fewer capture runs than
-    # register_min_runs, or under register_min_axis_runs of them across the weakest direction: no correction
-    register_map: bool = False
+    # register_min_runs, or under register_min_axis_runs of them across the weakest direction: no correction.
+    # On: typical-world landmark error 1.01 / 2.21 m -> 0.71 / 1.51 m pooled (docs/bench/lifting-register.json)
+    register_map: bool = True
     register_min_runs: int = 3
     register_min_axis_runs: float = 0.5
     register_prior_sigma_m: float = 1.5  # per-axis σ of OSM's local offset (published: 1-4 m)

@@ -181,6 +181,7 @@ def build_tile(
     lifter = get_lifter(lc.depth, run, walls, matcher, **(lift_options or {}))
     views: list[LiftView] = []
     to_describe: list[Features] = []
+    t = time.perf_counter()  # building the backends is no stage's time
     for crop in crops:
         mask = masker.mask(crop)
         t = clock.add("mask", t)

@@ -221,7 +221,8 @@ def test_register_crops_counts_each_pano_once():
 def test_on_the_simulator_the_estimate_uses_only_reported_poses_and_narrows_the_offset(layout):
     """Per tile of a `typical` city: the registration reads the reported pano positions and the mapped roads (it
     equals the estimate from those, not from the true positions), and over the tiles where it applies it brings
-    the map closer to the true buildings near the panos than no correction does."""
+    the map closer to the true buildings near the panos than no correction does (measured, seeds 0 and 1: Eixample
+    13 tiles, 0.89 m of offset left against 1.13 m; old town 7 tiles, 0.67 m against 1.35 m)."""
     errors, raw = [], []
     for seed in (0, 1):
         city = SimCity.build(layout, seed=seed, map_error="typical")
@@ -255,6 +256,5 @@ def test_on_the_simulator_the_estimate_uses_only_reported_poses_and_narrows_the_
             target = -moved[near].mean(axis=0)  # what would move the mapped buildings near the panos onto the truth
             errors.append(np.linalg.norm(off.shift - target))
             raw.append(np.linalg.norm(target))
-    print(f"{layout}: {len(errors)} tiles, offset left {np.mean(errors):.2f} m against {np.mean(raw):.2f} m")
     assert len(errors) >= 6
     assert np.mean(errors) < 0.85 * np.mean(raw)

@@ -1,11 +1,14 @@
 """Issue 13's landmark-error target for the default lifter in the `typical` world (map and pose error).
 
-A tile of simulated Eixample is built from the map as mapped and the crops' reported poses (what a user has), and
-every stored landmark is scored against the true walls. The target is at most 0.5 m median and 1.5 m p90.
+One whole tile per layout (Eixample's busiest, the old town's and Helsinki's 132-viewpoint tiles, as
+`benchmarks/bench_lifting.py` measures them) is built from the map as mapped and the crops' reported poses (what a
+user has), the map registered onto those poses (`lift.register_map`, the default), and every stored landmark is
+scored against the true walls. The target is at most 0.5 m median and 1.5 m p90, pooled over the layouts.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from spotter.config import SpotterConfig
@@ -16,30 +19,35 @@ from spotter.pipeline import build_tile, train_codebook
 from spotter.sim.city import SimCity
 from spotter.tiling import plan_region, tile_graph
 
-VIEWPOINTS = 48  # bench_lifting.py's (the first 24 alone: 0.41 m / 1.45 m, docs/bench/lifting-floor.json)
+TILES = (("eixample", 0), ("oldtown", 2), ("helsinki", 3))  # layout, rank by viewpoint count (bench_lifting.py's)
 
 
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
     reason=(
-        "issue 13: the default lifter (raycast) lands on the mapped walls, so its error is the map's per-building "
-        "offset: on these 48 viewpoints 0.60 m median / 1.62 m p90 (docs/bench/lifting.json); "
-        "shifting the whole map by its best translation does not help (docs/lifting.md), and triangulation "
-        "needs overlapping crops that 30 m street-view sampling does not give"
+        "issue 13: raycast lands on the mapped walls, so its error is each building's map offset; registering the "
+        "map onto the tile's pano positions removes the local mean offset (pooled 1.01 / 2.21 m -> 0.71 / 1.51 m; "
+        "Eixample 0.76 / 1.50, old town 0.66 / 1.53, Helsinki 0.76 / 1.51 m: docs/bench/lifting-register.json), "
+        "what is left is per building, and triangulation needs overlapping crops that 30 m sampling does not give"
     ),
 )
 def test_default_lifter_meets_the_typical_target():
     cfg = SpotterConfig()
-    city = SimCity.build("eixample", seed=0, map_error="typical")
-    provider = SimProvider(city)
-    groups = plan_region(city.mapped, cfg)
-    tile_id = max(groups, key=lambda t: len(groups[t]))
-    vps = groups[tile_id][:VIEWPOINTS]
-    codebook = train_codebook([provider.fetch(v) for v in vps[::6]], cfg)
-    graph = tile_graph(city.mapped, TileKey.parse(tile_id), cfg.tiles.halo_m)
-    result = build_tile(tile_id, vps, provider, city.mapped, cfg, codebook, graph, {"imagery": "sim"})
-    err = summarise(tile_landmark_errors(result.tile, city.map.walls()))
-    print(f"default lifter '{cfg.lift.depth}', typical: {err}")
-    assert err.points > 500 * VIEWPOINTS  # the landmarks localization needs are there
+    errors, viewpoints = [], 0
+    for layout, rank in TILES:
+        city = SimCity.build(layout, seed=0, map_error="typical")
+        provider = SimProvider(city)
+        groups = plan_region(city.mapped, cfg)
+        tile_id = sorted(groups, key=lambda t: (-len(groups[t]), t))[rank]
+        vps = groups[tile_id]
+        codebook = train_codebook([provider.fetch(v) for v in vps[:: max(1, len(vps) // 8)]], cfg)
+        graph = tile_graph(city.mapped, TileKey.parse(tile_id), cfg.tiles.halo_m)
+        result = build_tile(tile_id, vps, provider, city.mapped, cfg, codebook, graph, {"imagery": "sim"})
+        assert result.tile.attrs["map_registration"]["applied"]
+        errors.append(tile_landmark_errors(result.tile, city.map.walls()))
+        viewpoints += len(vps)
+    err = summarise(np.concatenate(errors))
+    print(f"default lifter '{cfg.lift.depth}', typical, pooled over {len(TILES)} tiles: {err}")
+    assert err.points > 500 * viewpoints  # the landmarks localization needs are there
     assert err.median <= 0.5 and err.p90 <= 1.5
