@@ -14,7 +14,7 @@ import shapely.affinity
 from shapely.geometry import LineString, box
 
 from spotter.camera import Camera, Intrinsics, Pose
-from spotter.config import SpotterConfig
+from spotter.config import LiftConfig, SpotterConfig
 from spotter.geo import tile_id
 from spotter.imagery.base import Crop, Viewpoint
 from spotter.imagery.sim import SimProvider
@@ -25,11 +25,12 @@ from spotter.tiles.schema import TileGraph
 from spotter.tiling import plan_region
 from spotter.vision.features import get_extractor
 from spotter.vision.lift import WallIndex
-from spotter.vision.lift.registration import RegistrationParams, RoadIndex, estimate_offset, register_crops
+from spotter.vision.lift.registration import RoadIndex, estimate_offset, register_crops, registration_params
 from tests.synthetic import textured
 
 MAP_SHIFT = np.array([0.8, -0.6])  # mapped minus true, metres (east, north)
-WIDE = RegistrationParams(prior_sigma_m=1e6)  # no prior: the plain robust fit
+DEFAULT = registration_params(LiftConfig())  # 3 runs, half a run across, prior and noise σ 1.5 m
+WIDE = replace(DEFAULT, prior_sigma_m=1e6)  # no prior: the plain robust fit
 
 
 def grid_map(shift=(0.0, 0.0), lines=(0.0, 100.0, 200.0), horizontal=True, vertical=True) -> MapData:
@@ -83,7 +84,7 @@ def test_prior_shrinks_the_fit_by_runs_over_runs_plus_noise_over_prior_squared()
     """With σ_noise = σ_prior and 6 runs across each axis the Gaussian MAP is 6/7 of the plain fit (the robust loss
     bends it by under 5 mm at these residuals)."""
     xy, dates = panos_on(grid_map())
-    off = estimate_offset(xy, dates, RoadIndex.from_map(grid_map(MAP_SHIFT)), RegistrationParams())
+    off = estimate_offset(xy, dates, RoadIndex.from_map(grid_map(MAP_SHIFT)), DEFAULT)
     np.testing.assert_allclose(off.shift, -MAP_SHIFT * 6.0 / 7.0, atol=5e-3)
 
 
@@ -111,14 +112,15 @@ def test_a_run_off_its_road_pulls_the_robust_fit_less_than_least_squares():
 def test_falls_back_to_no_correction_with_too_few_runs():
     xy, dates = panos_on(grid_map())
     first_two = [i for i, d in enumerate(dates) if d in dates[:4]]  # the panos of two edges (3 each)
-    off = estimate_offset(xy[first_two], [dates[i] for i in first_two], RoadIndex.from_map(grid_map(MAP_SHIFT)))
+    mapped = RoadIndex.from_map(grid_map(MAP_SHIFT))
+    off = estimate_offset(xy[first_two], [dates[i] for i in first_two], mapped, DEFAULT)
     assert not off.applied and off.runs == 2 and off.reason == "2 capture runs on mapped roads, fewer than 3"
     np.testing.assert_array_equal(off.shift, [0.0, 0.0])
 
 
 def test_falls_back_to_no_correction_with_roads_in_one_direction():
     xy, dates = panos_on(grid_map(vertical=False))
-    off = estimate_offset(xy, dates, RoadIndex.from_map(grid_map(MAP_SHIFT, vertical=False)))
+    off = estimate_offset(xy, dates, RoadIndex.from_map(grid_map(MAP_SHIFT, vertical=False)), DEFAULT)
     assert not off.applied and off.runs == 6 and off.reason == "roads in one direction only (0.0 runs across them)"
     np.testing.assert_array_equal(off.shift, [0.0, 0.0])
 
@@ -126,9 +128,9 @@ def test_falls_back_to_no_correction_with_roads_in_one_direction():
 def test_panos_far_from_roads_or_at_intersections_are_not_evidence():
     mapped = RoadIndex.from_map(grid_map(MAP_SHIFT))
     xy, dates = panos_on(grid_map(), at=(3.0, 97.0))  # within 8 m of an edge's end: ambiguous
-    assert estimate_offset(xy, dates, mapped).panos == 0
+    assert estimate_offset(xy, dates, mapped, DEFAULT).panos == 0
     xy, dates = panos_on(grid_map(), lateral=9.0)  # beyond the 8 m snap: on no mapped road
-    off = estimate_offset(xy, dates, mapped)
+    off = estimate_offset(xy, dates, mapped, DEFAULT)
     assert off.panos == 0 and off.reason == "0 capture runs on mapped roads, fewer than 3"
 
 
@@ -244,14 +246,14 @@ def test_on_the_simulator_the_estimate_uses_only_reported_poses_and_narrows_the_
                 )
                 for p in panos.values()
             ]
-            off = register_crops(crops, city.mapped, RegistrationParams())
+            off = register_crops(crops, city.mapped, DEFAULT)
             reported = np.array([[p.reported_easting, p.reported_northing] for p in panos.values()])
             truexy = np.array([[p.easting, p.northing] for p in panos.values()])
             dates = [p.date for p in panos.values()]
-            np.testing.assert_array_equal(off.shift, estimate_offset(reported, dates, roads).shift)
+            np.testing.assert_array_equal(off.shift, estimate_offset(reported, dates, roads, DEFAULT).shift)
             if not off.applied:
                 continue
-            assert not np.array_equal(off.shift, estimate_offset(truexy, dates, roads).shift)
+            assert not np.array_equal(off.shift, estimate_offset(truexy, dates, roads, DEFAULT).shift)
             near = np.min(np.linalg.norm(centres[:, None] - truexy[None], axis=2), axis=1) < 40.0
             target = -moved[near].mean(axis=0)  # what would move the mapped buildings near the panos onto the truth
             errors.append(np.linalg.norm(off.shift - target))

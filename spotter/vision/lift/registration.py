@@ -36,13 +36,13 @@ _MIN_NORMAL_COHERENCE = 0.9
 class RegistrationParams:
     """How the offset is estimated, and the minimum evidence below which no correction is applied."""
 
+    min_runs: int  # capture runs (road x capture date) needed at all
+    min_axis_runs: float  # runs' worth of evidence needed along the weakest direction
+    prior_sigma_m: float  # per-axis σ of the map's local offset (OSM: 1-4 m published): shrinks thin fits
+    noise_sigma_m: float  # σ of one run's offset about n·c: street-view pose σ (and lane jitter)
     max_snap_m: float = 8.0  # a pano farther than this from every mapped road is not on a mapped road
     end_margin_m: float = 8.0  # panos this close to their road's ends (intersections) are ambiguous: skipped
-    min_runs: int = 3  # capture runs (road x capture date) needed at all
-    min_axis_runs: float = 0.5  # runs' worth of evidence needed along the weakest direction
     max_shift_m: float = 6.0  # a larger estimate is implausible for OSM (1-4 m published): no correction
-    noise_sigma_m: float = 1.5  # σ of one run's offset about n·c: street-view pose σ (and lane jitter)
-    prior_sigma_m: float = 1.5  # per-axis σ of the map's local offset (OSM: 1-4 m published): shrinks thin fits
 
 
 @dataclass
@@ -118,9 +118,7 @@ class RoadIndex:
         return road, normal, offset
 
 
-def estimate_offset(
-    xy: np.ndarray, dates: Sequence[str], roads: RoadIndex, params: RegistrationParams = RegistrationParams()
-) -> MapOffset:
+def estimate_offset(xy: np.ndarray, dates: Sequence[str], roads: RoadIndex, params: RegistrationParams) -> MapOffset:
     """The shift c that moves the mapped map onto the reported pano positions xy [N,2] (one row per pano).
 
     Model: a pano's offset across its mapped road is n·c plus zero-mean noise shared along its capture run (a road
@@ -160,7 +158,7 @@ def estimate_offset(
 
 
 def registration_params(lc: LiftConfig) -> RegistrationParams:
-    """The estimator's settings from the lifting configuration (the rest keep their defaults)."""
+    """The estimator's settings from the lifting configuration (the snapping and plausibility bounds are fixed)."""
     return RegistrationParams(
         min_runs=lc.register_min_runs,
         min_axis_runs=lc.register_min_axis_runs,
