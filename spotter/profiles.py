@@ -20,7 +20,8 @@ The paper's rules and where they are applied (section of the paper -> setting):
 - III-A2 a 4096-D NetVLAD global descriptor: `global_desc` vlad with 64 clusters and no PCA (64 x 64 = 4096-D).
 - III-A3 per-pixel metric depth from a neural estimator (MapAnything), then the OSM facade-distance filter τ_dist:
   `lift.depth` `sim`, the simulator's per-pixel depth at the crop's reported pose (a perfect depth network);
-  `lift.tau_dist_m` stays 1 m (the paper gives no value). No multi-view consistency check (`lift.max_neighbours` 0).
+  `lift.tau_dist_m` stays 1 m (the paper gives no value). No multi-view consistency check (`lift.max_neighbours` 0)
+  and no registration of the map to the street-view poses (`lift.register_map` off).
 - III-B1 K_t = 1024 query keypoints; r = 15·λ + σ_GPS or 38·λ with λ ∈ [0.5, 2] (×0.85 / ×1.30); heading filter
   120° from ~6 s of GPS motion, trusted after 2 m of displacement; top-K by cosine: `localizer` (both profiles),
   with `gps_motion_checks` off (no noise test on the GPS heading or speed) and no coverage floor.
@@ -56,6 +57,7 @@ PAPER: dict[str, Any] = {
         "mask": "sim",  # LangSAM's stand-in: the simulator's building labels
         "depth": "sim",  # MapAnything's stand-in: the simulator's per-pixel depth
         "max_neighbours": 0,  # no multi-view consistency check
+        "register_map": False,  # the map as given: no registration to the street-view poses
     },
     "localizer": {
         "fuse_gps_prior": False,

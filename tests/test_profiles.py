@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 EXPECTED_PAPER = {
     "features": {"backend": "xfeat", "matcher": "lightglue", "db_max_keypoints": 10_000, "query_max_keypoints": 1024},
     "global_desc": {"backend": "vlad", "clusters": 64, "pca_dim": 0},
-    "lift": {"mask": "sim", "depth": "sim", "max_neighbours": 0},
+    "lift": {"mask": "sim", "depth": "sim", "max_neighbours": 0, "register_map": False},
     "localizer": {
         "fuse_gps_prior": False,
         "hold_gps_fix": True,
