@@ -144,9 +144,9 @@ class LocalizerConfig:
     min_pnp_inliers: int = 20
     sigma_p0_m: float = 20.0
     v_max_mps: float = 2.5
-    # not the paper's 0.5 m: the odometry's step error is centimetres (the odometry baseline ends within 0.31 m mean
-    # APE of the ground truth in the paper suite), and at 0.5 m per frame the filter forgot the odometry within a
-    # second and followed every noisy fix (docs/bench/localize-honest.json)
+    # not the paper's 0.5 m: the odometry's step error is centimetres (the paper suite's odometry baseline: 0.31 m
+    # mean APE), and at 0.5 m per frame the filter forgets the odometry within a second and follows every noisy fix
+    # (docs/bench/localize-honest.json measures the change together with the four settings below)
     sigma_q_odo_m: float = 0.2
     procrustes_pairs: int = 5
     procrustes_min_span_m: float = 5.0
@@ -158,9 +158,10 @@ class LocalizerConfig:
     sigma_r_scale: float = 3.0
     sigma_r_min_m: float = 2.0
     sigma_r_max_m: float = 50.0
-    # not in the paper: σ_r is at least σ_r_min · N_ref / N_inliers. The paper's 3·RMSE/√N sits at its 2 m floor on
-    # nearly every frame, while in the typical world PnP from 20-25 inliers was off by a median 8.6 m and from 100+
-    # by 2.1 m (docs/bench/localize-honest.json); 0: the paper's σ_r alone
+    # not in the paper: σ_r is at least σ_r_min · N_ref / N_inliers. The paper's 3·RMSE/√N sat at its 2 m floor
+    # (median) in every inlier bin, while in the typical world PnP from 20-25 inliers was off by a median 8.4 m in
+    # Helsinki and 10.4 m in the old town, from 100+ by 1.7 and 3.6 m (docs/bench/localize-honest.json); 0: the
+    # paper's σ_r alone
     sigma_r_ref_inliers: int = 60
     gate_margin_m: float = 22.0
     gate_speed_factor: float = 1.5
