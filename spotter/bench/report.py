@@ -213,7 +213,7 @@ def _profile_lines(data: dict[str, Any], extra: dict[str, BenchState]) -> list[s
         if same:
             lines += [f"## Profile `{data['profile']}` on the same frames", "", f"| Method {SCORE_HEAD}"]
             lines += [f"|---{SCORE_RULE}", *(f"| {n} {_score_cells(s)}" for n, s in same["methods"].items())]
-            lines += _place_lines(same, f", profile {data['profile']} on the same frames")
+            lines += [*_place_lines(same, f", profile {data['profile']} on the same frames"), ""]
     return lines
 
 
