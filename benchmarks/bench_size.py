@@ -1,12 +1,13 @@
 """Database size against accuracy: bytes per viewpoint and SpotterGPS APE / R@5 m for re-encoded databases.
 
-Not a test. Takes a database that `spotter bench` built (OUT/worlds/WORLD/db/CITY-xfeat) and the suite's
-rendered sequences (OUT/sequences/*/seq_*), re-writes every tile in each variant (the K highest-scoring
-keypoints of each viewpoint, descriptors stored as int8 or product-quantised pqM), and localizes every
-native sequence with SpotterGPS against the re-written tiles. The same landmarks in every variant, so the
-rows differ only in what is stored. Writes the rows with the machine and load to --out (docs/bench/size.json).
-Run: .venv/bin/python benchmarks/bench_size.py --bench OUT [--world typical] [--keypoints 0 512 256]
-     [--dtypes int8 pq32 pq16] [--out docs/bench/size.json]   (K = 0 keeps every keypoint)
+Not a test. Takes the xfeat databases that `spotter bench --suite SUITE` built (OUT/worlds/WORLD/db/CITY-xfeat)
+and the suite's rendered native sequences (OUT/sequences/SET/seq_*), re-writes every tile in each variant (the K
+highest-scoring keypoints of each viewpoint, descriptors stored as int8 or product-quantised pqM), and localizes
+every native sequence with SpotterGPS against its city's re-written tiles. The same landmarks in every variant, so
+the rows differ only in what is stored. Writes the rows (pooled and per sequence set) with the machine and load to
+--out (docs/bench/size.json).
+Run: .venv/bin/python benchmarks/bench_size.py --bench OUT [--suite quick|paper] [--world typical]
+     [--keypoints 0 512 256] [--dtypes int8 pq32 pq16] [--out docs/bench/size.json]   (K = 0 keeps every keypoint)
 """
 
 from __future__ import annotations
@@ -81,59 +82,81 @@ class VariantSource:
         return read_tile(path)
 
 
-def measure(db: Path, sequences: list[Path], cfg: SpotterConfig, keypoints: int, dtype: str, out: Path) -> dict:
-    """One variant: every tile re-written, every sequence localized with GPS, the pooled scores."""
-    with tempfile.TemporaryDirectory(prefix="spotter-size-") as tmp:
-        source = VariantSource(open_source(db), keypoints, dtype, Path(tmp))
-        for tid in source.tile_ids():
-            source.read_tile(tid)
-        runs = []
-        for seq in sequences:
-            store = TileStore(source, cfg.localizer.tile_cache_size)
-            sequence = read_sequence(seq)
-            loc = build_localizer(store, sequence, "gps", cfg)
-            results = [loc.process(f) for f in frame_inputs(sequence, store.epsg, loc.K)]
-            csv = out / f"k{keypoints}-{dtype}" / f"{seq.parent.name}-{seq.name}.csv"
-            write_all(csv, results, store.epsg)
-            runs.append((csv, seq / "gt.csv"))
-        scores = pooled_scores(runs)
-        viewpoints = sum(source.viewpoints.values())
-        row = {
-            "keypoints_per_viewpoint": keypoints or "all",
-            "descriptor_dtype": dtype,
-            "bytes": sum(source.bytes.values()),
-            "viewpoints": viewpoints,
-            "bytes_per_viewpoint": sum(source.bytes.values()) / max(viewpoints, 1),
-            **{k: scores[k] for k in ("ape_mean", "ape_median", "r3", "r5", "r10", "with_estimate", "frames")},
-        }
+@dataclass
+class City:
+    """One city of the suite: its database, its native sequences and its build settings."""
+
+    db: Path
+    sequences: list[Path]
+    cfg: SpotterConfig
+
+
+def measure(cities: dict[str, City], keypoints: int, dtype: str, out: Path) -> dict:
+    """One variant: every tile of every city re-written, every sequence localized with GPS against its city's tiles,
+    the scores pooled over all of them and per sequence set."""
+    total_bytes, viewpoints, runs = 0, 0, {}
+    for city in cities.values():
+        with tempfile.TemporaryDirectory(prefix="spotter-size-") as tmp:
+            source = VariantSource(open_source(city.db), keypoints, dtype, Path(tmp))
+            for tid in source.tile_ids():
+                source.read_tile(tid)
+            for seq in city.sequences:
+                store = TileStore(source, city.cfg.localizer.tile_cache_size)
+                sequence = read_sequence(seq)
+                loc = build_localizer(store, sequence, "gps", city.cfg)
+                results = [loc.process(f) for f in frame_inputs(sequence, store.epsg, loc.K)]
+                csv = out / f"k{keypoints}-{dtype}" / f"{seq.parent.name}-{seq.name}.csv"
+                write_all(csv, results, store.epsg)
+                runs.setdefault(seq.parent.name, []).append((csv, seq / "gt.csv"))
+            total_bytes += sum(source.bytes.values())
+            viewpoints += sum(source.viewpoints.values())
+    keys = ("ape_mean", "ape_median", "r3", "r5", "r10", "with_estimate", "frames")
+    row = {
+        "keypoints_per_viewpoint": keypoints or "all",
+        "descriptor_dtype": dtype,
+        "bytes": total_bytes,
+        "viewpoints": viewpoints,
+        "bytes_per_viewpoint": total_bytes / max(viewpoints, 1),
+        **{k: v for k, v in pooled_scores([r for rs in runs.values() for r in rs]).items() if k in keys},
+        "per_set": {s: {k: v for k, v in pooled_scores(rs).items() if k in keys} for s, rs in runs.items()},
+    }
     print(json.dumps(row), flush=True)
     return row
 
 
 def main() -> None:
+    from spotter.bench.suites import get_suite
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--bench", type=Path, required=True, help="a `spotter bench` output folder (the quick suite)")
+    ap.add_argument("--bench", type=Path, required=True, help="a `spotter bench` output folder")
+    ap.add_argument("--suite", default="quick", help="the suite that folder holds (its cities and sequence sets)")
     ap.add_argument("--world", default="typical")
-    ap.add_argument("--db", default="helsinki-small-xfeat", help="database folder name under worlds/WORLD/db")
     ap.add_argument("--keypoints", type=int, nargs="+", default=[0, 512, 256])
     ap.add_argument("--dtypes", nargs="+", default=["int8", "pq32", "pq16"])
     ap.add_argument("--out", type=Path, default=Path("docs/bench/size.json"))
     args = ap.parse_args()
-    db = args.bench / "worlds" / args.world / "db" / args.db
-    sequences = sorted(p for p in (args.bench / "sequences").glob("*/seq_*") if (p / "gt.csv").is_file())
-    if not (db / "catalog.json").is_file() or not sequences:
-        raise SystemExit(f"bench_size: no database at {db} or no sequences under {args.bench / 'sequences'}")
-    from spotter.bench.suites import SUITES
-
-    cfg = SpotterConfig().override(SUITES["quick"]["cities"]["helsinki-small"]["build"])
+    suite = get_suite(args.suite)
+    cities: dict[str, City] = {}
+    for set_name, spec in suite["sequences"].items():
+        city = spec["city"]
+        db = args.bench / "worlds" / args.world / "db" / f"{city}-xfeat"
+        sequences = sorted(p for p in (args.bench / "sequences" / set_name).glob("seq_*") if (p / "gt.csv").is_file())
+        if not (db / "catalog.json").is_file() or not sequences:
+            raise SystemExit(f"bench_size: no database at {db} or no sequences under {args.bench / 'sequences'}")
+        if city not in cities:
+            cities[city] = City(db, [], SpotterConfig().override(suite["cities"][city]["build"] or {}))
+        cities[city].sequences += sequences
     with tempfile.TemporaryDirectory(prefix="spotter-size-runs-") as runs:
-        rows = [measure(db, sequences, cfg, k, d, Path(runs)) for k in args.keypoints for d in args.dtypes]
+        rows = [measure(cities, k, d, Path(runs)) for k in args.keypoints for d in args.dtypes]
     command = "python benchmarks/bench_size.py " + " ".join(sys.argv[1:])
-    write_raw_report(
-        args.out,
-        command,
-        {"database": str(db.relative_to(args.bench)), "world": args.world, "sequences": len(sequences), "rows": rows},
-    )
+    report = {
+        "suite": args.suite,
+        "world": args.world,
+        "databases": {c: str(city.db.relative_to(args.bench)) for c, city in cities.items()},
+        "sequences": sum(len(city.sequences) for city in cities.values()),
+        "rows": rows,
+    }
+    write_raw_report(args.out, command, report)
 
 
 if __name__ == "__main__":
