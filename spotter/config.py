@@ -232,10 +232,13 @@ class LocalizerConfig:
     # GPS mode (not in the paper, whose SpotterGPS filter sees PnP positions only and predicts from the GPS heading):
     # predict along the aligned odometry when the frame has it, and fuse each frame's own GPS fix into the filter as
     # a measurement of σ = `gps_update_sigma_scale` × its reported σ, so a run of frames without a PnP position
-    # does not drift away from a good fix (docs/bench/localize-honest.json)
+    # does not drift away from a good fix (docs/bench/localize-honest.json). The scale is 2 because GPS errors are
+    # correlated over seconds (bias, multipath) and the filter treats each 1 Hz fix as independent: at 1 a σ-30 fix
+    # pulled a filter just started at σ_p0 = 20 m by 31 % of its error (tests/test_localize_seeds.py's Eixample
+    # seq_003 at σ 30: 8.64 m mean APE without the update, 35.23 m at scale 1, 9.62 m at 2)
     gps_odometry_prediction: bool = True
     gps_update: bool = True
-    gps_update_sigma_scale: float = 1.0
+    gps_update_sigma_scale: float = 2.0
     # both modes (not in the paper): a PnP position (or, SpotterGPS, a GPS fix) whose innovation d from the predicted
     # filter exceeds k·s (s² = σ_KF² + σ², per axis) is fused with its σ grown by d / (k·s) (a Huber weight), so a
     # look-alike facade or a multipath fix tens of metres off does not drag the filter (0: every σ as it is)

@@ -346,7 +346,7 @@ def test_gps_prediction_without_an_alignment_keeps_the_gps_heading():
 
 
 def test_gps_fix_of_the_frame_is_fused_into_the_filter():
-    plain = dataclasses.replace(CFG, innovation_huber_k=0.0)
+    plain = dataclasses.replace(CFG, innovation_huber_k=0.0, gps_update_sigma_scale=1.0)
     state = TrackState.initial(plain)
     state.kf = KalmanFilter2D(np.zeros(2), 2.0)  # P = 4 I
     GpsPolicy(plain).measure(state, frame(1.0, gps=(10.0, 0.0, 2.0)))  # gain 4 / (4 + 4) = 0.5
@@ -361,8 +361,12 @@ def test_gps_fix_of_the_frame_is_fused_into_the_filter():
     assert state.kf.x.tolist() == before.tolist()
 
 
-def test_gps_fix_far_off_the_filter_is_down_weighted():
+def test_gps_fix_is_fused_at_twice_its_sigma_and_down_weighted_far_off_the_filter():
+    assert CFG.gps_update_sigma_scale == 2.0 and CFG.innovation_huber_k == 3.0
     state = TrackState.initial(CFG)
-    state.kf = KalmanFilter2D(np.zeros(2), 4.0)  # P = 16 I; fix σ 3: s = 5, beyond k·s = 15 m σ grows
-    GpsPolicy(CFG).measure(state, frame(1.0, gps=(60.0, 0.0, 3.0)))  # σ 3 · 60 / 15 = 12: gain 16 / (16 + 144)
+    state.kf = KalmanFilter2D(np.zeros(2), 4.0)  # P = 16 I
+    GpsPolicy(CFG).measure(state, frame(1.0, gps=(6.0, 0.0, 1.5)))  # σ 3, within 3·5 m: gain 16 / (16 + 9)
+    assert state.kf.x == pytest.approx([6.0 * 16 / 25, 0.0]) and state.kf.P[0, 0] == pytest.approx(16 * 9 / 25)
+    state.kf = KalmanFilter2D(np.zeros(2), 4.0)  # fix σ 1.5 -> 3: s = 5, beyond k·s = 15 m its σ grows
+    GpsPolicy(CFG).measure(state, frame(1.2, gps=(60.0, 0.0, 1.5)))  # σ 3 · 60 / 15 = 12: gain 16 / (16 + 144)
     assert state.kf.x == pytest.approx([6.0, 0.0]) and state.kf.P[0, 0] == pytest.approx(16 * 144 / 160)
