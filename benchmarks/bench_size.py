@@ -1,13 +1,18 @@
 """Database size against accuracy: bytes per viewpoint and SpotterGPS APE / R@5 m for re-encoded databases.
 
 Not a test. Takes the xfeat databases that `spotter bench --suite SUITE` built (OUT/worlds/WORLD/db/CITY-xfeat)
-and the suite's rendered native sequences (OUT/sequences/SET/seq_*), re-writes every tile in each variant (the K
-highest-scoring keypoints of each viewpoint, descriptors stored as int8 or product-quantised pqM), and localizes
-every native sequence with SpotterGPS against its city's re-written tiles. The same landmarks in every variant, so
-the rows differ only in what is stored. Writes the rows (pooled and per sequence set) with the machine and load to
---out (docs/bench/size.json).
+and the suite's rendered native sequences (OUT/sequences/SET/seq_*), re-writes every tile in each variant (K
+keypoints of each viewpoint, descriptors stored as int8 or product-quantised pqM, geometry float32 or compact fixed
+point), and localizes every native sequence with SpotterGPS against its city's re-written tiles. The same landmarks
+in every variant, so the rows differ only in what is stored. Writes the rows (pooled and per sequence set) with the
+machine and load to --out (docs/bench/size.json).
+Which K keypoints (--select): conf, the K of highest lifting confidence (kp_conf); rank, the K the extractor
+scored highest (a viewpoint's rows are stored best first); grid, the same ranking spread over a grid of image cells
+(each cell's best, then each cell's second best, ...).
 Run: .venv/bin/python benchmarks/bench_size.py --bench OUT [--suite quick|paper] [--world typical]
-     [--keypoints 0 512 256] [--dtypes int8 pq32 pq16] [--out docs/bench/size.json]   (K = 0 keeps every keypoint)
+     [--keypoints 0 512 256] [--dtypes int8 pq32 pq16] [--geometry float32 compact] [--select conf]
+     [--variant K:DTYPE:GEOMETRY:SELECT ...] [--out docs/bench/size.json]
+(K = 0 keeps every keypoint; the rows are every combination of the lists, or the --variant rows when given)
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import argparse
 import json
 import sys
 import tempfile
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,20 +35,44 @@ from spotter.localize.output import write_all
 from spotter.localize.run import build_localizer, frame_inputs
 from spotter.localize.sequence import read_sequence
 from spotter.localize.tilestore import TileStore, open_source
+from spotter.tiles.geometry import GEOMETRIES
 from spotter.tiles.schema import TileData
 from spotter.tiles.source import TileSource
-from spotter.tiles.store import read_tile, write_tile
+from spotter.tiles.store import DESCRIPTOR_DTYPES, read_tile, write_tile
+
+SELECTIONS = ("conf", "rank", "grid")
+GRID_CELL_PX = 80  # grid selection: 8 x 8 cells on a 640 x 640 crop
 
 
-def top_keypoints(tile: TileData, k: int) -> TileData:
-    """The tile with only the k highest-scoring keypoints of each viewpoint (k = 0 keeps all)."""
+def grid_order(xy: np.ndarray, cell_px: float = GRID_CELL_PX) -> np.ndarray:
+    """Indices of keypoints xy [N,2] (listed best first) visiting the cells round robin: every cell's best, then
+    every cell's second best, ...; ties within a round keep the ranking."""
+    cell = np.floor(np.asarray(xy, np.float64) / cell_px).astype(np.int64)
+    cell_id = cell[:, 0] * 1_000_003 + cell[:, 1]
+    _, inverse = np.unique(cell_id, return_inverse=True)
+    round_ = np.zeros(len(xy), np.int64)
+    seen: dict[int, int] = {}
+    for i, c in enumerate(inverse.tolist()):
+        round_[i] = seen.get(c, 0)
+        seen[c] = round_[i] + 1
+    return np.lexsort((np.arange(len(xy)), round_))
+
+
+def top_keypoints(tile: TileData, k: int, select: str = "conf") -> TileData:
+    """The tile with only k keypoints of each viewpoint, chosen by `select` (see the module text; k = 0 keeps all)."""
     if k <= 0:
         return tile
     keep, offsets = [], [0]
     for v in range(tile.n_viewpoints):
         sl = tile.keypoint_slice(v)
         idx = np.arange(sl.start, sl.stop)
-        best = idx[np.argsort(-tile.kp_conf[sl], kind="stable")[:k]]
+        if select == "conf":
+            order = np.argsort(-tile.kp_conf[sl], kind="stable")
+        elif select == "grid":
+            order = grid_order(tile.kp_xy[sl])
+        else:
+            order = np.arange(len(idx))
+        best = idx[order[:k]]
         keep.append(np.sort(best))
         offsets.append(offsets[-1] + len(best))
     rows = np.concatenate(keep) if keep else np.zeros(0, np.int64)
@@ -59,6 +89,8 @@ class VariantSource:
     base: TileSource
     keypoints: int
     dtype: str
+    geometry: str
+    select: str
     folder: Path
     bytes: dict[str, int] = field(default_factory=dict)
     viewpoints: dict[str, int] = field(default_factory=dict)
@@ -75,8 +107,8 @@ class VariantSource:
     def read_tile(self, tile_id: str) -> TileData:
         path = self.folder / f"{tile_id}.zarr.zip"
         if not path.is_file():
-            tile = top_keypoints(self.base.read_tile(tile_id), self.keypoints)
-            write_tile(tile, path, descriptor_dtype=self.dtype)
+            tile = top_keypoints(self.base.read_tile(tile_id), self.keypoints, self.select)
+            write_tile(tile, path, descriptor_dtype=self.dtype, keypoint_geometry=self.geometry)
             self.bytes[tile_id] = path.stat().st_size
             self.viewpoints[tile_id] = tile.n_viewpoints
         return read_tile(path)
@@ -91,13 +123,38 @@ class City:
     cfg: SpotterConfig
 
 
-def measure(cities: dict[str, City], keypoints: int, dtype: str, out: Path) -> dict:
+@dataclass(frozen=True)
+class Variant:
+    """One row: how many keypoints per viewpoint (0: all), chosen how, and how descriptors and geometry are stored."""
+
+    keypoints: int
+    dtype: str
+    geometry: str = "float32"
+    select: str = "conf"
+
+    @property
+    def name(self) -> str:
+        return f"k{self.keypoints}-{self.select}-{self.dtype}-{self.geometry}"
+
+
+def parse_variant(text: str) -> Variant:
+    """'K:DTYPE:GEOMETRY:SELECT' (the last two optional) as a Variant; SystemExit on a malformed one."""
+    parts = text.split(":")
+    if not 2 <= len(parts) <= 4 or not parts[0].isdigit():
+        raise SystemExit(f"bench_size: --variant must be K:DTYPE[:GEOMETRY[:SELECT]], got '{text}'")
+    return Variant(int(parts[0]), *parts[1:])
+
+
+def measure(cities: dict[str, City], variant: Variant, out: Path) -> dict:
     """One variant: every tile of every city re-written, every sequence localized with GPS against its city's tiles,
     the scores pooled over all of them and per sequence set."""
+    start = time.perf_counter()
     total_bytes, viewpoints, runs = 0, 0, {}
     for city in cities.values():
         with tempfile.TemporaryDirectory(prefix="spotter-size-") as tmp:
-            source = VariantSource(open_source(city.db), keypoints, dtype, Path(tmp))
+            source = VariantSource(
+                open_source(city.db), variant.keypoints, variant.dtype, variant.geometry, variant.select, Path(tmp)
+            )
             for tid in source.tile_ids():
                 source.read_tile(tid)
             for seq in city.sequences:
@@ -105,20 +162,23 @@ def measure(cities: dict[str, City], keypoints: int, dtype: str, out: Path) -> d
                 sequence = read_sequence(seq)
                 loc = build_localizer(store, sequence, "gps", city.cfg)
                 results = [loc.process(f) for f in frame_inputs(sequence, store.epsg, loc.K)]
-                csv = out / f"k{keypoints}-{dtype}" / f"{seq.parent.name}-{seq.name}.csv"
+                csv = out / variant.name / f"{seq.parent.name}-{seq.name}.csv"
                 write_all(csv, results, store.epsg)
                 runs.setdefault(seq.parent.name, []).append((csv, seq / "gt.csv"))
             total_bytes += sum(source.bytes.values())
             viewpoints += sum(source.viewpoints.values())
     keys = ("ape_mean", "ape_median", "r3", "r5", "r10", "with_estimate", "frames")
     row = {
-        "keypoints_per_viewpoint": keypoints or "all",
-        "descriptor_dtype": dtype,
+        "keypoints_per_viewpoint": variant.keypoints or "all",
+        "selection": variant.select if variant.keypoints else "all",
+        "descriptor_dtype": variant.dtype,
+        "keypoint_geometry": variant.geometry,
         "bytes": total_bytes,
         "viewpoints": viewpoints,
         "bytes_per_viewpoint": total_bytes / max(viewpoints, 1),
         **{k: v for k, v in pooled_scores([r for rs in runs.values() for r in rs]).items() if k in keys},
         "per_set": {s: {k: v for k, v in pooled_scores(rs).items() if k in keys} for s, rs in runs.items()},
+        "seconds": round(time.perf_counter() - start, 1),
     }
     print(json.dumps(row), flush=True)
     return row
@@ -133,8 +193,17 @@ def main() -> None:
     ap.add_argument("--world", default="typical")
     ap.add_argument("--keypoints", type=int, nargs="+", default=[0, 512, 256])
     ap.add_argument("--dtypes", nargs="+", default=["int8", "pq32", "pq16"])
+    ap.add_argument("--geometry", nargs="+", default=["float32"], choices=GEOMETRIES)
+    ap.add_argument("--select", default="conf", choices=SELECTIONS, help="which K keypoints a variant keeps")
+    ap.add_argument("--variant", nargs="+", default=[], help="rows K:DTYPE:GEOMETRY:SELECT (replace the lists)")
     ap.add_argument("--out", type=Path, default=Path("docs/bench/size.json"))
     args = ap.parse_args()
+    variants = [parse_variant(v) for v in args.variant] or [
+        Variant(k, d, g, args.select) for k in args.keypoints for d in args.dtypes for g in args.geometry
+    ]
+    for v in variants:
+        if v.geometry not in GEOMETRIES or v.select not in SELECTIONS or v.dtype not in DESCRIPTOR_DTYPES:
+            raise SystemExit(f"bench_size: variant '{v.name}' names an unknown dtype, geometry or selection")
     suite = get_suite(args.suite)
     cities: dict[str, City] = {}
     for set_name, spec in suite["sequences"].items():
@@ -146,17 +215,20 @@ def main() -> None:
         if city not in cities:
             cities[city] = City(db, [], SpotterConfig().override(suite["cities"][city]["build"] or {}))
         cities[city].sequences += sequences
-    with tempfile.TemporaryDirectory(prefix="spotter-size-runs-") as runs:
-        rows = [measure(cities, k, d, Path(runs)) for k in args.keypoints for d in args.dtypes]
     command = "python benchmarks/bench_size.py " + " ".join(sys.argv[1:])
     report = {
         "suite": args.suite,
         "world": args.world,
         "databases": {c: str(city.db.relative_to(args.bench)) for c, city in cities.items()},
         "sequences": sum(len(city.sequences) for city in cities.values()),
-        "rows": rows,
+        "variants": [v.name for v in variants],
+        "rows": [],
     }
-    write_raw_report(args.out, command, report)
+    with tempfile.TemporaryDirectory(prefix="spotter-size-runs-") as runs:
+        for v in variants:  # the report is re-written after every row, so a stopped run keeps the rows it finished
+            report["rows"].append(measure(cities, v, Path(runs)))
+            report["complete"] = len(report["rows"]) == len(variants)
+            write_raw_report(args.out, command, report)
 
 
 if __name__ == "__main__":

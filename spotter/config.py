@@ -17,6 +17,7 @@ import yaml
 
 from spotter.errors import InputError
 from spotter.fileio import sha256_bytes
+from spotter.tiles.geometry import GEOMETRIES
 
 
 @dataclass(frozen=True)
@@ -52,6 +53,9 @@ class FeatureConfig:
     query_max_keypoints: int = 1024
     mnn_min_cosine: float = 0.82
     descriptor_dtype: str = "int8"
+    # how tiles store keypoint pixels, 3D points and confidences: float32, or compact fixed point (1/32 px, 1 cm
+    # relative to the viewpoint, 1/255; `spotter.tiles.geometry`)
+    keypoint_geometry: str = "float32"
     weights_path: str = ""  # user-supplied weights (superpoint; overrides the wheel's for aliked/disk)
     matcher_weights_path: str = ""  # LightGlue weights (superpoint needs them; overrides the wheels' for the others)
 
@@ -319,6 +323,10 @@ def _read_yaml(path: str | Path) -> dict[str, Any]:
     return data
 
 
+# keys that take one of a few names, checked when set from a file or a flag
+_CHOICES: dict[str, tuple[str, ...]] = {"features.keypoint_geometry": GEOMETRIES}
+
+
 def _merge(obj: Any, overrides: dict[str, Any], where: str) -> Any:
     names = {f.name: f for f in dataclasses.fields(obj)}
     changes: dict[str, Any] = {}
@@ -332,6 +340,9 @@ def _merge(obj: Any, overrides: dict[str, Any], where: str) -> Any:
             changes[key] = _merge(current, value, f"{where}{key}.")
         else:
             changes[key] = _coerce(value, type(current), f"{where}{key}")
+            choices = _CHOICES.get(f"{where}{key}")
+            if choices is not None and changes[key] not in choices:
+                raise InputError(f"config key '{where}{key}' must be one of {', '.join(choices)}, got {value!r}")
     return dataclasses.replace(obj, **changes)
 
 

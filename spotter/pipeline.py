@@ -242,6 +242,7 @@ def build_tile(
         "codebook_id": codebook.id if codebook is not None and run.global_desc.backend == "vlad" else "",
         "weights_sha256": weights_identity(run),
         "descriptor_dtype": run.features.descriptor_dtype,
+        "keypoint_geometry": run.features.keypoint_geometry,
         **focal_attrs(views),
         "source": dict(source),
         "built_at": datetime.now(UTC).isoformat(timespec="seconds"),

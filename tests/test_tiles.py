@@ -136,7 +136,7 @@ def test_unknown_schema_version_is_refused(tmp_path):
     tile = make_tile()
     write_tile(tile, tmp_path)
     blob = _with_schema_version(tmp_path / tile_filename(tile.tile_id), 7)
-    msg = "tile 32635_1540_26688_250: unknown schema_version 7 (this reader supports 1, 2)"
+    msg = "tile 32635_1540_26688_250: unknown schema_version 7 (this reader supports 1, 2, 3)"
     with pytest.raises(InputError) as e1:
         read_tile(blob)
     assert str(e1.value) == msg

@@ -13,8 +13,10 @@ from typing import Any
 
 import numpy as np
 
-SCHEMA_VERSION = 2  # 2: descriptors may be product-quantised ('pqM' dtypes, `spotter.tiles.pq`)
-READABLE_SCHEMA_VERSIONS = (1, 2)
+# 2: descriptors may be product-quantised ('pqM' dtypes, `spotter.tiles.pq`); 3: keypoint geometry may be fixed
+# point (attribute keypoint_geometry 'compact', `spotter.tiles.geometry`; absent in 1 and 2: float32)
+SCHEMA_VERSION = 3
+READABLE_SCHEMA_VERSIONS = (1, 2, 3)
 
 
 def readable_schema(version: object) -> bool:

@@ -25,7 +25,7 @@ from zarr.storage import MemoryStore, ZipStore
 
 from spotter.errors import InputError
 from spotter.fileio import atomic_path, sha256_file
-from spotter.tiles import pq
+from spotter.tiles import geometry, pq
 from spotter.tiles.schema import (
     SCHEMA_VERSION,
     VIEWPOINT_FIELDS,
@@ -62,13 +62,17 @@ def tile_filename(tile_id: str) -> str:
     return f"{tile_id}{TILE_SUFFIX}"
 
 
-def write_tile(tile: TileData, path: Path, descriptor_dtype: str | None = None) -> str:
+def write_tile(
+    tile: TileData, path: Path, descriptor_dtype: str | None = None, keypoint_geometry: str | None = None
+) -> str:
     """Write a tile atomically and return the sha256 of the written file.
 
     `path` is the destination file, or an existing folder (the file is then `<tile_id>.zarr.zip` in it).
     `descriptor_dtype` is float16 (default, or `tile.attrs["descriptor_dtype"]`), int8 (quantised with
     one scale per tile, stored in the attributes) or pqM (M bytes per descriptor with the tile's own product
     quantiser, see `spotter.tiles.pq`; a tile with too few descriptors to train one is stored int8).
+    `keypoint_geometry` is float32 (default, or `tile.attrs["keypoint_geometry"]`) or compact (fixed point, see
+    `spotter.tiles.geometry`; a tile whose values do not fit is stored float32).
     """
     path = Path(path)
     if path.is_dir():
@@ -76,16 +80,19 @@ def write_tile(tile: TileData, path: Path, descriptor_dtype: str | None = None) 
     dtype = descriptor_dtype or tile.attrs.get("descriptor_dtype", "float16")
     if dtype not in DESCRIPTOR_DTYPES:
         raise InputError(f"descriptor dtype must be one of {', '.join(DESCRIPTOR_DTYPES)}, got '{dtype}'")
+    geom = keypoint_geometry or tile.attrs.get("keypoint_geometry", "float32")
+    geometry.check_geometry(geom)
     _check_shapes(tile)
+    stored = geometry.encode(geom, tile.kp_xy, tile.kp_xyz, tile.kp_conf, tile.kp_offsets, tile.viewpoints, tile.origin)
     if pq.subvectors(dtype) and len(tile.kp_desc) < pq.MIN_TRAINING:
         dtype = "int8"
     desc, scale, centroids = _encode_descriptors(tile.kp_desc, dtype)
-    attrs = _structural_attrs(tile, desc, dtype, scale)
+    attrs = _structural_attrs(tile, desc, dtype, scale, stored.geometry)
     with atomic_path(path) as tmp:
         tmp.unlink()  # ZipStore creates the file itself
         store = ZipStore(tmp, mode="w")
         try:
-            _write_group(store, tile, desc, centroids, attrs)
+            _write_group(store, tile, desc, centroids, stored, attrs)
         finally:
             store.close()
         digest = sha256_file(tmp)
@@ -94,6 +101,8 @@ def write_tile(tile: TileData, path: Path, descriptor_dtype: str | None = None) 
 
 def read_tile(source: Path | bytes, dequantize: bool = True) -> TileData:
     """Load a tile from its file or from the file's bytes; int8 descriptors come back as float16 by default.
+
+    Compact keypoint geometry always comes back as float32 (kp_xyz relative to the tile origin), as built.
 
     A corrupt or truncated tile is bad input: whatever zip, JSON, zarr or codec error it causes becomes InputError.
     """
@@ -129,6 +138,15 @@ def _read_group(group: zarr.Group, dequantize: bool) -> TileData:
         desc = (desc.astype(np.float32) * np.float32(attrs["descriptor_scale"])).astype(np.float16)
     elif dequantize and pq.subvectors(attrs["descriptor_dtype"]):
         desc = pq.decode(desc, _load(group["pq_centroids"]).astype(np.float32)).astype(np.float16)
+    kp_offsets = _load(group["kp_offsets"])
+    origin = (float(attrs["origin"][0]), float(attrs["origin"][1]))
+    stored = geometry.StoredGeometry(
+        attrs.get("keypoint_geometry", "float32"),  # schema 1 and 2 tiles are float32
+        _load(group["kp_xy"]),
+        _load(group["kp_xyz"]),
+        _load(group["kp_conf"]),
+    )
+    kp_xy, kp_xyz, kp_conf = geometry.decode(stored, kp_offsets, viewpoints, origin)
     gr = group["graph"]
     graph = TileGraph(
         node_id=_load(gr["node_id"]),
@@ -139,15 +157,15 @@ def _read_group(group: zarr.Group, dequantize: bool) -> TileData:
     return TileData(
         tile_id=attrs["tile_id"],
         epsg=int(attrs["epsg"]),
-        origin=(float(attrs["origin"][0]), float(attrs["origin"][1])),
+        origin=origin,
         size_m=float(attrs["size_m"]),
         viewpoints=viewpoints,
         global_desc=_load(group["global"]),
-        kp_offsets=_load(group["kp_offsets"]),
-        kp_xy=_load(group["kp_xy"]),
+        kp_offsets=kp_offsets,
+        kp_xy=kp_xy,
         kp_desc=desc,
-        kp_xyz=_load(group["kp_xyz"]),
-        kp_conf=_load(group["kp_conf"]),
+        kp_xyz=kp_xyz,
+        kp_conf=kp_conf,
         graph=graph,
         attrs=attrs,
     )
@@ -246,7 +264,9 @@ def _encode_descriptors(desc: np.ndarray, dtype: str) -> tuple[np.ndarray, float
     return np.clip(np.round(d / scale), -127, 127).astype(np.int8), scale, None
 
 
-def _structural_attrs(tile: TileData, desc: np.ndarray, dtype: str, scale: float) -> dict[str, Any]:
+def _structural_attrs(
+    tile: TileData, desc: np.ndarray, dtype: str, scale: float, keypoint_geometry: str
+) -> dict[str, Any]:
     attrs = dict(tile.attrs)
     attrs.update(
         schema_version=SCHEMA_VERSION,
@@ -258,6 +278,7 @@ def _structural_attrs(tile: TileData, desc: np.ndarray, dtype: str, scale: float
         local_dim=int(desc.shape[1]) if desc.ndim == 2 else 0,
         descriptor_dtype=dtype,
         descriptor_scale=scale,
+        keypoint_geometry=keypoint_geometry,
         global_dtype="float16",
     )
     attrs.setdefault("counts", {})
@@ -266,7 +287,12 @@ def _structural_attrs(tile: TileData, desc: np.ndarray, dtype: str, scale: float
 
 
 def _write_group(
-    store: ZipStore, tile: TileData, desc: np.ndarray, centroids: np.ndarray | None, attrs: dict[str, Any]
+    store: ZipStore,
+    tile: TileData,
+    desc: np.ndarray,
+    centroids: np.ndarray | None,
+    stored: geometry.StoredGeometry,
+    attrs: dict[str, Any],
 ) -> None:
     group = zarr.create_group(store, zarr_format=3, attributes=attrs)
     vp = group.create_group("viewpoints")
@@ -275,12 +301,12 @@ def _write_group(
         _put(vp, name, values.astype(str) if kind == "U" else values.astype(kind))
     _put(group, "global", np.asarray(tile.global_desc, dtype=np.float16))
     _put(group, "kp_offsets", np.asarray(tile.kp_offsets, dtype=np.int64))
-    _put(group, "kp_xy", np.asarray(tile.kp_xy, dtype=np.float32))
+    _put(group, "kp_xy", stored.kp_xy)
     _put(group, "kp_desc", desc)
     if centroids is not None:
         _put(group, "pq_centroids", centroids)
-    _put(group, "kp_xyz", np.asarray(tile.kp_xyz, dtype=np.float32))
-    _put(group, "kp_conf", np.asarray(tile.kp_conf, dtype=np.float32))
+    _put(group, "kp_xyz", stored.kp_xyz)
+    _put(group, "kp_conf", stored.kp_conf)
     gr = group.create_group("graph")
     g = tile.graph
     _put(gr, "node_id", np.asarray(g.node_id).astype(str))
