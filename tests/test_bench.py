@@ -98,6 +98,18 @@ def test_suites_are_named_dicts_with_the_paper_layouts_and_sigmas():
         get_suite("paper", "none,none")
 
 
+def test_a_suite_narrows_to_the_named_backends_and_its_profiles_with_it():
+    assert get_suite("paper", backend="xfeat")["backends"] == ["xfeat"]
+    assert get_suite("paper", backend="sift, xfeat")["backends"] == ["sift", "xfeat"]  # the first is Spotter's
+    assert get_suite("paper", backend="sift,xfeat")["profiles"]["paper"]["backends"] == ["xfeat"]
+    with pytest.raises(InputError, match="^suite 'paper' has no backend 'aliked' \\(choose from xfeat, sift\\)$"):
+        get_suite("paper", backend="xfeat,aliked")
+    with pytest.raises(InputError, match="^a backend is named twice in 'xfeat,xfeat'$"):
+        get_suite("paper", backend="xfeat,xfeat")
+    with pytest.raises(InputError, match="^suite 'paper': profile 'paper' runs none of the backends sift$"):
+        get_suite("paper", backend="sift")
+
+
 def test_stamps_reuse_only_matching_keys(tmp_path):
     out = tmp_path / "thing"
     out.mkdir()

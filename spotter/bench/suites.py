@@ -163,9 +163,10 @@ SUITES: dict[str, dict[str, Any]] = {
 WORLDS = ("none", "typical", "poor")
 
 
-def get_suite(name: str, world: str | None = None) -> dict[str, Any]:
+def get_suite(name: str, world: str | None = None, backend: str | None = None) -> dict[str, Any]:
     """A deep copy of the named suite (callers may edit it), in the given worlds only when `world` names them (one,
-    or several separated by commas, the first being the main one); unknown names are InputErrors listing the
+    or several separated by commas, the first being the main one), with only the feature backends `backend` names
+    (comma-separated, of the suite's own; the first is Spotter's); unknown names are InputErrors listing the
     choices."""
     if name not in SUITES:
         raise InputError(f"unknown suite '{name}' (choose from {', '.join(SUITES)})")
@@ -178,10 +179,27 @@ def get_suite(name: str, world: str | None = None) -> dict[str, Any]:
     suite = copy.deepcopy(SUITES[name])
     if worlds is not None:
         suite["worlds"] = worlds
+    if backend is not None:
+        _keep_backends(suite, name, [b.strip() for b in backend.split(",")])
     for seq_name, seq in suite["sequences"].items():
         if seq["city"] not in suite["cities"]:
             raise InputError(f"suite '{name}': sequence set '{seq_name}' names unknown city '{seq['city']}'")
     return suite
+
+
+def _keep_backends(suite: dict[str, Any], name: str, chosen: list[str]) -> None:
+    """Narrow the suite and its profile entries to the `chosen` backends, in the order given."""
+    for b in chosen:
+        if b not in suite["backends"]:
+            raise InputError(f"suite '{name}' has no backend '{b}' (choose from {', '.join(suite['backends'])})")
+    if len(set(chosen)) != len(chosen):
+        raise InputError(f"a backend is named twice in '{','.join(chosen)}'")
+    suite["backends"] = chosen
+    for profile, entry in (suite.get("profiles") or {}).items():
+        if entry.get("backends"):
+            entry["backends"] = [b for b in chosen if b in entry["backends"]]
+            if not entry["backends"]:
+                raise InputError(f"suite '{name}': profile '{profile}' runs none of the backends {', '.join(chosen)}")
 
 
 def side_world(suite: dict[str, Any]) -> dict[str, Any]:

@@ -68,6 +68,11 @@ def bench(
         "separated by commas, the first being the main one (e.g. typical,none); default: the suite's worlds "
         "(typical first; the paper suite adds none and poor beside it).",
     ),
+    backend: str | None = typer.Option(
+        None,
+        help="Build and run these feature backends only, of the suite's (e.g. xfeat; several separated by commas, "
+        "the first being Spotter's); default: the suite's (the paper suite: xfeat,sift).",
+    ),
     profile: str = typer.Option(
         BOTH,
         help="both (default): the tables of profile default, and beside them (results.json `paper_profile`) those of "
@@ -80,7 +85,7 @@ def bench(
     from spotter.bench.runner import on_frames_of, profile_results, results, run_suite, side_results
     from spotter.bench.suites import get_suite, side_world
 
-    definition = get_suite(suite, world)
+    definition = get_suite(suite, world, backend)
     profiles = bench_profiles(profile)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out must be a folder, got the file {out}")
