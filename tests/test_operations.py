@@ -324,8 +324,7 @@ def test_operator_path_pool_deploy_worker_run(server, tiny, tmp_path):
         assert res.returncode == 0, res.stdout + res.stderr + (tmp_path / "worker.log").read_text()[-3000:]
         assert "Flow run finished successfully in 'Completed'" in res.stdout
     finally:
-        worker.send_signal(signal.SIGINT)
-        worker.wait(60)
+        _stop(worker)
         log.close()
     after = {r.tile_id: r for r in cat.records()}
     assert _builds_of(cat, top) == {old: 1}  # exactly the stale tile, once
@@ -337,6 +336,17 @@ def test_operator_path_pool_deploy_worker_run(server, tiny, tmp_path):
     # prefect.yaml's parameters came from the environment of `prefect deploy`: no container path reached a run
     res = _prefect("deployment", "inspect", "refresh-stale/nightly-refresh", env=env)
     assert res.returncode == 0 and f"'{cat.root}'" in res.stdout and "/opt/spotter" not in res.stdout
+
+
+def _stop(worker: subprocess.Popen) -> None:
+    """Ctrl-C the worker as an operator would; killed if it has not shut down a minute later (on 2 cores at load 10
+    a worker once took longer than that to exit after its run had completed)."""
+    worker.send_signal(signal.SIGINT)
+    try:
+        worker.wait(60)
+    except subprocess.TimeoutExpired:
+        worker.kill()
+        worker.wait(30)
 
 
 def _flow_runs(api: str, deployment: str):
