@@ -298,3 +298,131 @@ def test_folder_of_posed_photos_builds_by_multiview_and_localizes_a_held_back_ph
     fq = xfeat.extract(held.image, cfg.features.query_max_keypoints)
     est = _pnp(tile, held, fq, cfg)
     assert np.linalg.norm(est - held.camera.pose.C) < 0.5
+
+
+def _clip_near_loop(cam, near):
+    """The renderer's and the map mask's near-plane clip as they were before their all-in-front shortcut."""
+    out = []
+    n = len(cam)
+    for i in range(n):
+        a, b = cam[i], cam[(i + 1) % n]
+        ina, inb = a[2] >= near, b[2] >= near
+        if ina:
+            out.append(a)
+        if ina != inb:
+            out.append(a + (b - a) * (near - a[2]) / (b[2] - a[2]))
+    return np.asarray(out, float).reshape(-1, 3)
+
+
+def _multiview_all_points(view, lifted, neighbours, matcher, max_deviation_m, min_support, walls=None, max_depth_m=80):
+    """multiview_consistency as it was before it cast only the valid points' rays: visibility of every point."""
+    from spotter.vision.facade_filter import ConsistencyResult, visible_from
+
+    n = len(lifted)
+    confirmed, contradicted, visible = np.zeros(n, int), np.zeros(n, int), np.zeros(n, int)
+    size0 = (view.crop.image.shape[1], view.crop.image.shape[0])
+    for nb_view, nb_lift in neighbours:
+        visible += visible_from(nb_view, lifted.xyz, walls, max_depth_m) & lifted.valid
+        size1 = (nb_view.crop.image.shape[1], nb_view.crop.image.shape[0])
+        m = matcher.match(view.features, nb_view.features, size0, size1)
+        if len(m) == 0:
+            continue
+        both = lifted.valid[m.idx0] & nb_lift.valid[m.idx1]
+        i0, i1 = m.idx0[both], m.idx1[both]
+        dev = np.linalg.norm(lifted.xyz[i0] - nb_lift.xyz[i1], axis=1)
+        np.add.at(confirmed, i0[dev <= max_deviation_m], 1)
+        np.add.at(contradicted, i0[dev > max_deviation_m], 1)
+    keep = lifted.valid.copy()
+    keep &= ~((contradicted > 0) & (confirmed == 0))
+    keep &= ~((visible > 0) & (confirmed < min_support))
+    return ConsistencyResult(keep, confirmed, contradicted, visible)
+
+
+def test_tile_equals_the_tile_of_the_build_before_its_speed_ups(scene, xfeat, monkeypatch):
+    """Issue 19's build speed-ups change no stored value: a tile built with the pre-speed-up code paths (nearest-wall
+    distance for the facade filter, every point's visibility ray, the looping near-plane clips, the renderer's depth
+    range tests on every pixel of every quad, kornia's resize to the same size) holds bitwise the same keypoints,
+    descriptors, landmarks, confidences and global descriptors."""
+    import kornia.feature
+
+    import spotter.pipeline
+    import spotter.sim.render
+    import spotter.vision.masks
+
+    city, walls, centre, along, side, dist = scene
+    provider = RenderProvider(city, occluders=_cars_in_front(walls, centre, along, side, dist))
+    vps = [  # 320 x 256: both sides multiples of 32, so XFeat's resize is the skipped identity
+        Viewpoint(v.id, v.easting, v.northing, v.heading_deg, v.pitch_deg, v.fov_deg, 320, 256, False)
+        for v in viewpoints_along(centre, along, side, [-6.0, -3.0, 0.0, 3.0, 6.0])
+    ]
+    cfg = SpotterConfig()
+    small = cfg.override({"global_desc": {"clusters": 8, "pca_dim": 0}})
+    codebook = train_codebook([provider.fetch(v) for v in vps[:3]], small, extractor=xfeat)
+    tid = tile_id(city.map.epsg, centre[0], centre[1], 250.0)
+    graph = TileGraph(np.array(["a"]), np.array([centre]), np.zeros((0, 2), np.int32), np.zeros(0, np.float32))
+    source = {"osm_sha256": city.map.source.sha256, "osm_date": "", "imagery": "sim"}
+    new = build_tile(tid, vps, provider, city.map, cfg, codebook, graph, source, extractor=xfeat).tile
+    with monkeypatch.context() as m:
+        m.setattr(WallIndex, "within", lambda self, xy, radius: self.distance_to(xy) <= radius)
+        m.setattr(spotter.pipeline, "multiview_consistency", _multiview_all_points)
+        m.setattr(spotter.sim.render, "_clip_near", _clip_near_loop)
+        m.setattr(spotter.sim.render, "_plane_range", lambda *args: (-np.inf, np.inf))  # every depth test, each pixel
+        m.setattr(spotter.vision.masks, "_clip_near", _clip_near_loop)
+        m.setattr(type(xfeat._model), "_preprocess_tensor", kornia.feature.XFeat._preprocess_tensor)
+        old = build_tile(tid, vps, provider, city.map, cfg, codebook, graph, source, extractor=xfeat).tile
+    assert new.attrs["counts"] == old.attrs["counts"]
+    assert new.attrs["counts"]["facade"] > new.attrs["counts"]["consistent"] > 500  # both filters removed points
+    for name in ("kp_offsets", "kp_xy", "kp_desc", "kp_xyz", "kp_conf", "global_desc"):
+        np.testing.assert_array_equal(getattr(new, name), getattr(old, name), err_msg=name)
+
+
+def test_within_is_distance_to_at_most_the_radius():
+    """The facade filter's bounded query against the nearest-wall distance, hand-computed for one 10 m wall and on
+    points placed at the radius (plus or minus 1e-12 m) off every wall of a simulated city."""
+    from spotter.mapdata import Walls
+
+    one = WallIndex(Walls(np.array([[0.0, 0.0]]), np.array([[10.0, 0.0]]), np.array([5.0]), np.array([0])))
+    xy = np.array([[5.0, 1.0], [5.0, 1.0 + 1e-9], [11.0, 0.0], [12.0, 0.0], [-0.5, 0.0], [5.0, -0.999]])
+    assert one.within(xy, 1.0).tolist() == [True, False, True, False, True, True]
+    assert one.within(xy, 2.0).tolist() == [True] * 6
+    assert one.within(np.zeros((0, 2)), 1.0).tolist() == []
+    empty = WallIndex(Walls(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0, int)))
+    assert empty.within(xy, 1.0).tolist() == [False] * 6
+    walls = WallIndex.from_map(SimCity.build("eixample", 0).map)
+    w = walls.walls
+    e = w.p1 - w.p0
+    n = np.stack([e[:, 1], -e[:, 0]], axis=1) / np.linalg.norm(e, axis=1)[:, None]
+    pts = [w.p0 + e * s + n * k for s in (0.1, 0.5, 0.9) for k in (-1 - 1e-12, -1.0, 1 - 1e-12, 1.0, 1 + 1e-12, 2.5)]
+    pts = np.concatenate(pts)
+    keep = walls.within(pts, 1.0)
+    np.testing.assert_array_equal(keep, walls.distance_to(pts) <= 1.0)
+    assert 0.3 < keep.mean() < 0.9  # points on both sides of the radius
+
+
+def test_multiview_check_equals_the_check_that_casts_every_points_ray(scene, xfeat):
+    """Visibility rays only for valid points (and none with min_support 0, where visibility decides nothing): the
+    same keep flags and counts as casting every point's ray, with 40 of the points made invalid."""
+    city, walls, centre, along, side, dist = scene
+    provider = RenderProvider(city, occluders=_cars_in_front(walls, centre, along, side, dist))
+    cfg = SpotterConfig()
+    masker = get_masker("map", walls, cfg.lift.max_depth_m)
+    lifter = get_lifter("raycast", cfg, walls)
+    views, lifted = [], []
+    for vp in viewpoints_along(centre, along, side, [-4.0, 0.0, 4.0]):
+        crop = provider.fetch(vp)
+        views.append(LiftView(crop, xfeat.extract(crop.image, 2048, masker.mask(crop))))
+        lifted.append(lifter.lift(views[-1], []))
+    lifted[1].valid[::7][:40] = False
+    nbrs = [(views[0], lifted[0]), (views[2], lifted[2])]
+    matcher = MutualNearestNeighbour(cfg.features.mnn_min_cosine)
+    for support in (0, 1, 2):
+        got = multiview_consistency(views[1], lifted[1], nbrs, matcher, 1.0, support, walls)
+        want = _multiview_all_points(views[1], lifted[1], nbrs, matcher, 1.0, support, walls)
+        np.testing.assert_array_equal(got.keep, want.keep)
+        np.testing.assert_array_equal(got.confirmed, want.confirmed)
+        np.testing.assert_array_equal(got.contradicted, want.contradicted)
+        if support == 0:
+            assert got.visible is None
+        else:
+            np.testing.assert_array_equal(got.visible, want.visible)
+    assert 0 < want.visible.sum() and want.keep.sum() < got.keep.size - 40  # the support check dropped points

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import networkx as nx
 import numpy as np
 import pytest
@@ -167,3 +168,21 @@ def test_the_disk_keeps_the_four_most_recently_used_grounds(tmp_path, monkeypatc
     keys = [render._roads_key(c.map, Renderer(c).origin, c.seed) for c in cities[2:]]
     assert len(kept) == 4 and set(keys) == kept
     assert len(list((tmp_path / "sim-ground").glob("*.npy"))) == 12
+
+
+def test_finish_jpeg_round_trip_is_the_reversed_view_round_trip():
+    """The camera pipeline's JPEG stage swaps channels with cvtColor: the same bytes as encoding the reversed RGB view
+    and copying the reversed decoded one (what it did before), on a mapping-capture appearance."""
+    import dataclasses
+
+    from spotter.sim.appearance import Appearance
+
+    rgb = np.random.default_rng(3).integers(0, 256, (96, 128, 3), dtype=np.uint8)
+    app = Appearance.mapping(np.random.default_rng(5))
+    assert app.jpeg_quality == 90
+    before_jpeg = dataclasses.replace(app, jpeg_quality=0).finish(rgb)
+    ok, buf = cv2.imencode(".jpg", before_jpeg[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
+    want = cv2.imdecode(buf, cv2.IMREAD_COLOR)[:, :, ::-1]
+    got = app.finish(rgb)
+    assert ok and got.flags.c_contiguous and not np.array_equal(got, before_jpeg)
+    np.testing.assert_array_equal(got, want)

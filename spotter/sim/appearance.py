@@ -108,8 +108,10 @@ class Appearance:
             noise = cv2.resize(half, (w, h), interpolation=cv2.INTER_NEAREST) * np.float32(self.noise_sigma)
             img = cv2.add(img, noise, dtype=cv2.CV_8U)  # saturating add
         if self.jpeg_quality:
-            ok, buf = cv2.imencode(".jpg", img[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(self.jpeg_quality)])
-            img = cv2.imdecode(buf, cv2.IMREAD_COLOR)[:, :, ::-1].copy()
+            # channel swaps with cvtColor: the same bytes as copying the reversed views, several times faster
+            bgr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+            ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(self.jpeg_quality)])
+            img = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
         return img
 
 

@@ -422,11 +422,16 @@ class Renderer:
         a, b, c = n_cam[0] / d, n_cam[1] / d, np.float32(n_cam[2] / d)
         zmax = z_range[1] if z_range else self.far
         buf = tgt.inv_z[by0:by1, bx0:bx1]
-        top = _plane_max(float(a), float(b), float(c), us, vs)
+        low, top = _plane_range(float(a), float(b), float(c), us, vs)
         if top < 1.0 / zmax or top <= float(buf.min()):  # no pixel can pass the tests below: skip their passes
             return
-        inv = a * us[None, :] + b * vs[:, None] + c
-        m = (inv > buf) & (inv <= 1.0 / near) & (inv >= 1.0 / zmax)
+        inv = a * us[None, :] + b * vs[:, None]
+        inv += c  # in place: the same sums as (a u + b v) + c, one [h, w] float64 temporary fewer
+        m = inv > buf
+        if top > 1.0 / near:  # the range tests only where some pixel may fail them (most quads: none can)
+            m &= inv <= 1.0 / near
+        if low < 1.0 / zmax:
+            m &= inv >= 1.0 / zmax
         if not m.any():
             return
         if callable(tex):
@@ -511,21 +516,23 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
-def _plane_max(a: float, b: float, c: float, us: np.ndarray, vs: np.ndarray) -> float:
-    """An upper bound of a * u + b * v + c over the grid us x vs: the affine maximum lies at a corner; padded by
-    1e-9 of the terms' size, far above the rounding of the per-pixel float64 sums it bounds."""
-    u = max(a * float(us[0]), a * float(us[-1]))
-    v = max(b * float(vs[0]), b * float(vs[-1]))
+def _plane_range(a: float, b: float, c: float, us: np.ndarray, vs: np.ndarray) -> tuple[float, float]:
+    """Lower and upper bounds of a * u + b * v + c over the grid us x vs: the affine extremes lie at corners; padded
+    by 1e-9 of the terms' size, far above the rounding of the per-pixel float64 sums they bound."""
+    au = (a * float(us[0]), a * float(us[-1]))
+    bv = (b * float(vs[0]), b * float(vs[-1]))
     size = (
         abs(c)
         + abs(a) * max(abs(float(us[0])), abs(float(us[-1])))
         + abs(b) * max(abs(float(vs[0])), abs(float(vs[-1])))
     )
-    return c + u + v + 1e-9 * size
+    return c + min(au) + min(bv) - 1e-9 * size, c + max(au) + max(bv) + 1e-9 * size
 
 
 def _clip_near(cam: np.ndarray, near: float) -> np.ndarray:
     """Sutherland-Hodgman clip of a camera-frame polygon against z >= near (only the bbox needs it)."""
+    if (cam[:, 2] >= near).all():  # wholly in front (most quads): the loop would copy every vertex in order
+        return cam
     out = []
     n = len(cam)
     for i in range(n):

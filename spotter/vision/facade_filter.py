@@ -30,18 +30,19 @@ def facade_distance_keep(xyz: np.ndarray, walls: WallIndex, tau_dist_m: float) -
     finite = np.isfinite(xyz).all(axis=1)
     keep = np.zeros(len(xyz), dtype=bool)
     if finite.any():
-        keep[finite] = walls.distance_to(xyz[finite, :2]) <= tau_dist_m
+        keep[finite] = walls.within(xyz[finite, :2], tau_dist_m)
     return keep
 
 
 @dataclass
 class ConsistencyResult:
-    """Per point of the view: keep flag, and how many neighbours confirmed, contradicted or could see it."""
+    """Per point of the view: keep flag, and how many neighbours confirmed, contradicted or could see it (visible is
+    None with min_support 0, where visibility decides nothing and its raycasts are skipped)."""
 
     keep: np.ndarray
     confirmed: np.ndarray
     contradicted: np.ndarray
-    visible: np.ndarray
+    visible: np.ndarray | None
 
 
 def visible_from(view: LiftView, xyz: np.ndarray, walls: WallIndex | None, max_depth_m: float) -> np.ndarray:
@@ -74,11 +75,13 @@ def multiview_consistency(
     n = len(lifted)
     confirmed = np.zeros(n, int)
     contradicted = np.zeros(n, int)
-    visible = np.zeros(n, int)
+    visible = np.zeros(n, int) if min_support > 0 else None
     size0 = (view.crop.image.shape[1], view.crop.image.shape[0])
+    valid = np.flatnonzero(lifted.valid)  # only valid points count: the visibility of the others is not computed
+    xyz = lifted.xyz[valid]
     for nb_view, nb_lift in neighbours:
-        vis = visible_from(nb_view, lifted.xyz, walls, max_depth_m) & lifted.valid
-        visible += vis
+        if visible is not None:
+            visible[valid] += visible_from(nb_view, xyz, walls, max_depth_m)
         size1 = (nb_view.crop.image.shape[1], nb_view.crop.image.shape[0])
         m = matcher.match(view.features, nb_view.features, size0, size1)
         if len(m) == 0:
@@ -90,5 +93,6 @@ def multiview_consistency(
         np.add.at(contradicted, i0[dev > max_deviation_m], 1)
     keep = lifted.valid.copy()
     keep &= ~((contradicted > 0) & (confirmed == 0))
-    keep &= ~((visible > 0) & (confirmed < min_support))
+    if visible is not None:  # with min_support 0 no point has fewer confirmations than it needs
+        keep &= ~((visible > 0) & (confirmed < min_support))
     return ConsistencyResult(keep, confirmed, contradicted, visible)

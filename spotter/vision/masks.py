@@ -37,6 +37,8 @@ class FacadeMasker(Protocol):
 
 def _clip_near(poly: np.ndarray, near: float) -> np.ndarray:
     """Clip a camera-frame polygon [K,3] to z >= near (one Sutherland-Hodgman pass; OpenCV has no 3D clipper)."""
+    if (poly[:, 2] >= near).all():  # wholly in front (most walls): the loop would copy every vertex in order
+        return poly
     out = []
     for a, b in zip(poly, np.roll(poly, -1, axis=0), strict=True):
         ina, inb = a[2] >= near, b[2] >= near

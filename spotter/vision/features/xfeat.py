@@ -29,11 +29,25 @@ def xfeat_weights(file_name: str) -> Path:
     return path
 
 
-def _build(detection_threshold: float, runtime: str) -> Any:
+def _xfeat_class() -> type:
+    """kornia's XFeat, less the resize of an image whose sides are already multiples of 32 (the default 640 x 640
+    crops): bilinear resampling to the same size is an identity (weights 1 and 0, equal bitwise) that cost 7 ms per
+    crop on one core."""
+    import torch
     from kornia.feature import XFeat
 
+    class SameSizeXFeat(XFeat):
+        def _preprocess_tensor(self, x: torch.Tensor) -> tuple[torch.Tensor, float, float]:
+            if x.dim() != 4 or self._resized_size(*x.shape[-2:]) != tuple(x.shape[-2:]):
+                return super()._preprocess_tensor(x)
+            return x.float().to(next(self.net.parameters()).dtype), 1.0, 1.0
+
+    return SameSizeXFeat
+
+
+def _build(detection_threshold: float, runtime: str) -> Any:
     weights = xfeat_weights("xfeat.pt")
-    model = XFeat(detection_threshold=detection_threshold)
+    model = _xfeat_class()(detection_threshold=detection_threshold)
     model.net.load_state_dict(load_state_dict(weights))
     model.eval()
     if runtime == "onnx":

@@ -68,6 +68,18 @@ class WallIndex:
         _, dist = self.tree.query_nearest(shapely.points(xy), return_distance=True, all_matches=False)
         return np.asarray(dist, dtype=np.float64)
 
+    def within(self, xy: np.ndarray, radius: float) -> np.ndarray:
+        """Which ground points [N,2] lie within `radius` metres of some wall (distance <= radius, as distance_to).
+
+        One bounded STRtree query (GEOS dwithin): about 3 times faster than the nearest-wall search, whose
+        distance it needs only compared with `radius`."""
+        keep = np.zeros(len(xy), dtype=bool)
+        if len(self.walls) == 0 or len(xy) == 0:
+            return keep
+        hit, _ = self.tree.query(shapely.points(xy), predicate="dwithin", distance=float(radius))
+        keep[hit] = True
+        return keep
+
     def cast(self, origin: np.ndarray, dirs: np.ndarray, max_range: float) -> RayHits:
         """Nearest wall hit for rays origin + t*dirs (t > 0), only walls within max_range of the origin."""
         origin = np.asarray(origin, dtype=np.float64)
