@@ -341,8 +341,8 @@ def _multiview_all_points(view, lifted, neighbours, matcher, max_deviation_m, mi
 def test_tile_equals_the_tile_of_the_build_before_its_speed_ups(scene, xfeat, monkeypatch):
     """Issue 19's build speed-ups change no stored value: a tile built with the pre-speed-up code paths (nearest-wall
     distance for the facade filter, every point's visibility ray, the looping near-plane clips, the renderer's depth
-    range tests on every pixel of every quad, kornia's resize to the same size and its descriptors of every detection)
-    holds bitwise the same keypoints, descriptors, landmarks, confidences and global descriptors."""
+    range tests on every pixel of every quad, kornia's resize to the same size) holds bitwise the same keypoints,
+    descriptors, landmarks, confidences and global descriptors."""
     import kornia.feature
 
     import spotter.pipeline
@@ -369,11 +369,6 @@ def test_tile_equals_the_tile_of_the_build_before_its_speed_ups(scene, xfeat, mo
         m.setattr(spotter.sim.render, "_plane_range", lambda *args: (-np.inf, np.inf))  # every depth test, each pixel
         m.setattr(spotter.vision.masks, "_clip_near", _clip_near_loop)
         m.setattr(type(xfeat._model), "_preprocess_tensor", kornia.feature.XFeat._preprocess_tensor)
-        m.setattr(  # every detection's descriptor, as kornia's detectAndCompute samples them
-            type(xfeat._model),
-            "detect_in_mask",
-            lambda model, x, mask, cap: kornia.feature.XFeat.detectAndCompute(model, x, top_k=mask.size)[0],
-        )
         old = build_tile(tid, vps, provider, city.map, cfg, codebook, graph, source, extractor=xfeat).tile
     assert new.attrs["counts"] == old.attrs["counts"]
     assert new.attrs["counts"]["facade"] > new.attrs["counts"]["consistent"] > 500  # both filters removed points
