@@ -10,7 +10,7 @@ Which K keypoints (--select): conf, the K of highest lifting confidence (kp_conf
 scored highest (a viewpoint's rows are stored best first); grid, the same ranking spread over a grid of image cells
 (each cell's best, then each cell's second best, ...).
 Run: .venv/bin/python benchmarks/bench_size.py --bench OUT [--suite quick|paper] [--world typical]
-     [--keypoints 0 512 256] [--dtypes int8 pq32 pq16] [--geometry float32 compact] [--select conf]
+     [--sequences DIR] [--keypoints 0 512 256] [--dtypes int8 pq32 pq16] [--geometry float32 compact] [--select conf]
      [--variant K:DTYPE:GEOMETRY:SELECT ...] [--out docs/bench/size.json]
 (K = 0 keeps every keypoint; the rows are every combination of the lists, or the --variant rows when given)
 """
@@ -191,6 +191,7 @@ def main() -> None:
     ap.add_argument("--bench", type=Path, required=True, help="a `spotter bench` output folder")
     ap.add_argument("--suite", default="quick", help="the suite that folder holds (its cities and sequence sets)")
     ap.add_argument("--world", default="typical")
+    ap.add_argument("--sequences", type=Path, help="the rendered sequence sets (default: BENCH/sequences)")
     ap.add_argument("--keypoints", type=int, nargs="+", default=[0, 512, 256])
     ap.add_argument("--dtypes", nargs="+", default=["int8", "pq32", "pq16"])
     ap.add_argument("--geometry", nargs="+", default=["float32"], choices=GEOMETRIES)
@@ -205,13 +206,14 @@ def main() -> None:
         if v.geometry not in GEOMETRIES or v.select not in SELECTIONS or v.dtype not in DESCRIPTOR_DTYPES:
             raise SystemExit(f"bench_size: variant '{v.name}' names an unknown dtype, geometry or selection")
     suite = get_suite(args.suite)
+    seq_root = args.sequences or args.bench / "sequences"
     cities: dict[str, City] = {}
     for set_name, spec in suite["sequences"].items():
         city = spec["city"]
         db = args.bench / "worlds" / args.world / "db" / f"{city}-xfeat"
-        sequences = sorted(p for p in (args.bench / "sequences" / set_name).glob("seq_*") if (p / "gt.csv").is_file())
+        sequences = sorted(p for p in (seq_root / set_name).glob("seq_*") if (p / "gt.csv").is_file())
         if not (db / "catalog.json").is_file() or not sequences:
-            raise SystemExit(f"bench_size: no database at {db} or no sequences under {args.bench / 'sequences'}")
+            raise SystemExit(f"bench_size: no database at {db} or no sequences under {seq_root / set_name}")
         if city not in cities:
             cities[city] = City(db, [], SpotterConfig().override(suite["cities"][city]["build"] or {}))
         cities[city].sequences += sequences
@@ -221,6 +223,7 @@ def main() -> None:
         "world": args.world,
         "databases": {c: str(city.db.relative_to(args.bench)) for c, city in cities.items()},
         "sequences": sum(len(city.sequences) for city in cities.values()),
+        "sequence_folder": str(seq_root),
         "variants": [v.name for v in variants],
         "rows": [],
     }
