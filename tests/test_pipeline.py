@@ -126,18 +126,24 @@ def _cars_in_front(walls, centre, along, side, dist, n=3):
     return cars
 
 
-def test_multiview_check_removes_points_on_occluders(scene, xfeat):
+def _three_views_with_cars(scene, xfeat, cfg: SpotterConfig) -> tuple[list, list]:
+    """Three crops 4 m apart along the street with cars in front of the facade: their views and raycast lifts."""
     city, walls, centre, along, side, dist = scene
     provider = RenderProvider(city, occluders=_cars_in_front(walls, centre, along, side, dist))
-    cfg = SpotterConfig()
     masker = get_masker("map", walls, cfg.lift.max_depth_m)
     lifter = get_lifter("raycast", cfg, walls)
     views, lifted = [], []
     for vp in viewpoints_along(centre, along, side, [-4.0, 0.0, 4.0]):
         crop = provider.fetch(vp)
-        feats = xfeat.extract(crop.image, 2048, masker.mask(crop))
-        views.append(LiftView(crop, feats))
+        views.append(LiftView(crop, xfeat.extract(crop.image, 2048, masker.mask(crop))))
         lifted.append(lifter.lift(views[-1], []))
+    return views, lifted
+
+
+def test_multiview_check_removes_points_on_occluders(scene, xfeat):
+    walls = scene[1]
+    cfg = SpotterConfig()
+    views, lifted = _three_views_with_cars(scene, xfeat, cfg)
     matcher = MutualNearestNeighbour(cfg.features.mnn_min_cosine)
     res = multiview_consistency(
         views[1], lifted[1], [(views[0], lifted[0]), (views[2], lifted[2])], matcher, 1.0, 1, walls
@@ -402,16 +408,9 @@ def test_within_is_distance_to_at_most_the_radius():
 def test_multiview_check_equals_the_check_that_casts_every_points_ray(scene, xfeat):
     """Visibility rays only for valid points (and none with min_support 0, where visibility decides nothing): the
     same keep flags and counts as casting every point's ray, with 40 of the points made invalid."""
-    city, walls, centre, along, side, dist = scene
-    provider = RenderProvider(city, occluders=_cars_in_front(walls, centre, along, side, dist))
+    walls = scene[1]
     cfg = SpotterConfig()
-    masker = get_masker("map", walls, cfg.lift.max_depth_m)
-    lifter = get_lifter("raycast", cfg, walls)
-    views, lifted = [], []
-    for vp in viewpoints_along(centre, along, side, [-4.0, 0.0, 4.0]):
-        crop = provider.fetch(vp)
-        views.append(LiftView(crop, xfeat.extract(crop.image, 2048, masker.mask(crop))))
-        lifted.append(lifter.lift(views[-1], []))
+    views, lifted = _three_views_with_cars(scene, xfeat, cfg)
     lifted[1].valid[::7][:40] = False
     nbrs = [(views[0], lifted[0]), (views[2], lifted[2])]
     matcher = MutualNearestNeighbour(cfg.features.mnn_min_cosine)
