@@ -32,6 +32,7 @@ SCORE_KEYS = {
     "fps",
     "ms_per_frame",
     "ms_per_stage",
+    "reference_ms",
     "frames",
     "with_estimate",
 }
@@ -316,6 +317,7 @@ def test_smoke_suite_end_to_end_and_reused(run_cli, tmp_path):
     gps = data["methods"]["SpotterGPS"]
     assert gps["fps"] > 0 and set(gps["ms_per_stage"]) == set(STAGES)
     assert sum(gps["ms_per_stage"].values()) == pytest.approx(gps["ms_per_frame"], rel=1e-3)
+    assert gps["reference_ms"] == data["machine"]["reference_ms"]  # timed in this invocation, beside its reference
     # the main ablation adds noise to the sequence's own recorded GPS: σ = 0 is the recorded GPS itself
     assert set(data["gps_ablation"]) == {"0", "30"}
     assert data["gps_ablation"]["0"]["GPS only"] == data["methods"]["GPS only"]
@@ -395,6 +397,8 @@ def test_smoke_suite_end_to_end_and_reused(run_cli, tmp_path):
     assert {n: {k: v for k, v in s.items() if k != "start"} for n, s in again["paper_profile"]["methods"].items()} == (
         paper["methods"]
     )  # reused
+    # the reused runs keep the reference they were timed beside, whatever this invocation measured
+    assert again["methods"]["SpotterGPS"]["reference_ms"] == data["machine"]["reference_ms"]
 
 
 def db_viewpoints(data: dict) -> int:
@@ -422,6 +426,34 @@ def test_pooled_scores_give_time_per_frame_and_per_stage_from_the_trajectory(tmp
     assert s["ms_per_frame"] == pytest.approx(28.0) and s["fps"] == pytest.approx(1000 / 28.0)
     assert s["ms_per_stage"] == pytest.approx(dict.fromkeys(STAGES, 2.0) | {"features": 20.0})
     assert s["ape_mean"] == pytest.approx(2.5, abs=1e-3) and s["r3"] == 0.5 and s["r5"] == 1.0
+    assert s["reference_ms"] is None  # no stamp: no bench invocation timed it
+
+
+def test_pooled_scores_divide_by_the_reference_their_runs_were_timed_beside(tmp_path):
+    from spotter.bench.scoring import pooled_scores
+    from spotter.bench.stamps import write_stamp
+    from spotter.localize.engine import FrameResult
+    from spotter.localize.output import write_csv
+
+    proj = Projector(32631)
+    e0, n0 = 430_000.0, 4_590_000.0
+    lat, lon = proj.to_latlon(e0, n0)
+    runs = []
+    # run a: 3 timed frames, timed beside a 40 ms reference; run b: 1 timed frame beside 60 ms; run c: untimed
+    for name, frames, ref in (("a", 3, 40.0), ("b", 1, 60.0), ("c", 2, 90.0)):
+        ms = dict.fromkeys(STAGES, 1.0) if name != "c" else {}
+        rows = [FrameResult(str(k), 0.2 * k, e0, n0, 0.0, "localized", ms=ms) for k in range(frames)]
+        write_csv(tmp_path / f"{name}.csv", rows, 32631)
+        write_stamp(tmp_path / f"{name}.csv", "k", reference_ms=ref)
+        gt = "frame,t,lat,lon\n" + "".join(f"{k},{0.2 * k},{lat},{lon}\n" for k in range(frames))
+        (tmp_path / f"{name}.gt.csv").write_text(gt)
+        runs.append((tmp_path / f"{name}.csv", tmp_path / f"{name}.gt.csv"))
+    # frame-weighted over the timed runs only: (3 * 40 + 1 * 60) / 4 = 45 ms; the untimed run's 90 ms counts not
+    assert pooled_scores(runs)["reference_ms"] == pytest.approx(45.0)
+    assert pooled_scores(runs[2:])["reference_ms"] is None
+    # a timed run whose stamp has no reference (made before references were recorded) leaves the ratio unknown
+    write_stamp(runs[1][0], "k")
+    assert pooled_scores(runs)["reference_ms"] is None
 
 
 def test_scores_per_set_and_per_sequence_pool_the_frames_of_each(tmp_path):

@@ -34,23 +34,27 @@ def _bytes(n: float) -> str:
 
 
 def _speed_lines(data: dict[str, Any], machine: dict[str, Any]) -> list[str]:
-    """Per-stage time of each timed method, and its frame time as a multiple of the reference extraction."""
-    ref = machine.get("reference_ms")
+    """Per-stage time of each timed method, and its frame time as a multiple of the reference extraction measured by
+    the invocation that timed its runs (a rescored or resumed suite keeps each run's own yardstick)."""
     timed = {name: s for name, s in data["methods"].items() if s.get("ms_per_stage")}
     if not timed:
         return []
     stages = list(next(iter(timed.values()))["ms_per_stage"])
     lines = [
         "",
-        f"Time per frame (ms) by stage; the reference is {machine.get('reference', '–')}: "
-        f"{_num(ref, 1)} ms on this machine in this run.",
+        f"Time per frame (ms) by stage; the reference is {machine.get('reference', '–')}, timed by the bench "
+        f"invocation that timed each method's runs ({_num(machine.get('reference_ms'), 1)} ms in this one).",
         "",
     ]
-    lines += [f"| Method | {' | '.join(stages)} | total | × reference |", "|---" + "|---:" * (len(stages) + 2) + "|"]
+    lines += [
+        f"| Method | {' | '.join(stages)} | total | reference | × reference |",
+        "|---" + "|---:" * (len(stages) + 3) + "|",
+    ]
     for name, s in timed.items():
+        ref = s.get("reference_ms")
         ratio = s["ms_per_frame"] / ref if ref and s["ms_per_frame"] else None
         cells = " | ".join(_num(s["ms_per_stage"][k], 1) for k in stages)
-        lines.append(f"| {name} | {cells} | {_num(s['ms_per_frame'], 1)} | {_num(ratio, 2)} |")
+        lines.append(f"| {name} | {cells} | {_num(s['ms_per_frame'], 1)} | {_num(ref, 1)} | {_num(ratio, 2)} |")
     return lines
 
 

@@ -369,7 +369,7 @@ def run_method(
         for r in results:  # its frames cost what the run that filled the memo paid: not timed
             r.ms = {}
     write_all(csv, results, inputs.whole_store.epsg)
-    write_stamp(csv, key)
+    write_stamp(csv, key, reference_ms=state.machine.get("reference_ms"))
     _count(state, False)
     return csv
 

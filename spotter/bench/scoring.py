@@ -7,11 +7,13 @@ paper's definitions: APE mean/median over frames with an estimate, R@k over all 
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from spotter.bench.stamps import stamp_path
 from spotter.eval.metrics import THRESHOLDS_M, frame_errors
 from spotter.eval.trajectory import read_trajectory
 from spotter.localize.sequence import read_ground_truth
@@ -25,6 +27,7 @@ SCORE_KEYS = (
     "fps",
     "ms_per_frame",
     "ms_per_stage",
+    "reference_ms",
     "frames",
     "with_estimate",
 )
@@ -45,13 +48,34 @@ def stage_means(runs: list[tuple[Path, Path]]) -> dict[str, float] | None:
     return {k: float(np.mean([s.get(k, 0.0) for s in stages])) for k in stages[0]}
 
 
+def run_reference_ms(pred_csv: Path) -> float | None:
+    """The reference extraction time (ms) that the bench invocation which timed this run measured, from its stamp."""
+    try:
+        ref = json.loads(stamp_path(pred_csv).read_text()).get("reference_ms")
+    except (OSError, json.JSONDecodeError, AttributeError):
+        return None
+    return float(ref) if isinstance(ref, int | float) and ref > 0 else None
+
+
+def timed_reference_ms(runs: list[tuple[Path, Path, int]]) -> float | None:
+    """The reference of the timed runs, weighted by their timed frames, so that a resumed or rescored suite divides
+    each run's frame times by the yardstick measured beside them (issue 19: a ratio in one run); None when a timed
+    run has no recorded reference."""
+    timed = [(pred, n) for pred, _, n in runs if n]
+    refs = [run_reference_ms(pred) for pred, _ in timed]
+    if not timed or any(r is None for r in refs):
+        return None
+    return float(np.average(refs, weights=[n for _, n in timed]))
+
+
 def pooled_scores(runs: list[tuple[Path, Path]]) -> dict[str, Any]:
     """The results.json record of one method over (trajectory CSV, gt.csv) pairs; fps None where nothing is timed."""
-    apes, ms = [], []
+    apes, ms, timed = [], [], []
     for pred, gt in runs:
         ape, times = sequence_errors(pred, gt)
         apes.append(ape)
         ms += times
+        timed.append((pred, gt, len(times)))
     ape = np.concatenate(apes) if apes else np.zeros(0)
     ok = ape[~np.isnan(ape)]
     n = len(ape)
@@ -66,6 +90,7 @@ def pooled_scores(runs: list[tuple[Path, Path]]) -> dict[str, Any]:
         "fps": len(ms) / total_s if total_s > 0 else None,
         "ms_per_frame": 1000.0 * total_s / len(ms) if total_s > 0 else None,
         "ms_per_stage": stage_means(runs),
+        "reference_ms": timed_reference_ms(timed),
         "frames": n,
         "with_estimate": len(ok) / n if n else 0.0,
     }
