@@ -118,7 +118,8 @@ def test_header_reads_only_attributes(tmp_path):
     assert read_tile_header(path) == head
 
 
-def _with_schema_version(path, version: int) -> bytes:
+def with_root_attributes(path, **changes) -> bytes:
+    """The tile's bytes with its root attributes changed (a value None removes the attribute), arrays as written."""
     src = zipfile.ZipFile(path)
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w") as out:
@@ -126,7 +127,11 @@ def _with_schema_version(path, version: int) -> bytes:
             data = src.read(name)
             if name == "zarr.json":
                 meta = json.loads(data)
-                meta["attributes"]["schema_version"] = version
+                for key, value in changes.items():
+                    if value is None:
+                        del meta["attributes"][key]
+                    else:
+                        meta["attributes"][key] = value
                 data = json.dumps(meta).encode()
             out.writestr(name, data)
     return buf.getvalue()
@@ -135,7 +140,7 @@ def _with_schema_version(path, version: int) -> bytes:
 def test_unknown_schema_version_is_refused(tmp_path):
     tile = make_tile()
     write_tile(tile, tmp_path)
-    blob = _with_schema_version(tmp_path / tile_filename(tile.tile_id), 7)
+    blob = with_root_attributes(tmp_path / tile_filename(tile.tile_id), schema_version=7)
     msg = "tile 32635_1540_26688_250: unknown schema_version 7 (this reader supports 1, 2, 3)"
     with pytest.raises(InputError) as e1:
         read_tile(blob)

@@ -2,10 +2,6 @@
 
 from __future__ import annotations
 
-import io
-import json
-import zipfile
-
 import numpy as np
 import pytest
 import zarr
@@ -14,7 +10,7 @@ from zarr.storage import ZipStore
 from spotter.config import SpotterConfig
 from spotter.errors import InputError
 from spotter.tiles.store import read_tile, read_tile_header, tile_filename, write_tile
-from tests.test_tiles import assert_same_tile, make_tile
+from tests.test_tiles import assert_same_tile, make_tile, with_root_attributes
 
 # the stated quanta: half a step each way, plus float32's rounding of a value below 512 m (2^-15 m) for xyz
 XY_TOL, XYZ_TOL, CONF_TOL = 1 / 64, 0.005 + 2**-15, 1 / 510
@@ -92,26 +88,11 @@ def test_values_that_do_not_fit_keep_the_whole_tile_float32(tmp_path, xy, xyz, c
     assert_same_tile(tile, read_tile(path))
 
 
-def _as_schema_2(path) -> bytes:
-    """The tile's bytes as schema 2 wrote them: the same float32 arrays, version 2, no keypoint_geometry."""
-    src = zipfile.ZipFile(path)
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w") as out:
-        for name in src.namelist():
-            data = src.read(name)
-            if name == "zarr.json":
-                meta = json.loads(data)
-                meta["attributes"]["schema_version"] = 2
-                del meta["attributes"]["keypoint_geometry"]
-                data = json.dumps(meta).encode()
-            out.writestr(name, data)
-    return buf.getvalue()
-
-
 def test_schema_2_tiles_still_read(tmp_path):
     tile = make_tile()
     write_tile(tile, tmp_path)
-    blob = _as_schema_2(tmp_path / tile_filename(tile.tile_id))
+    # schema 2 wrote the same float32 arrays, with version 2 and no keypoint_geometry
+    blob = with_root_attributes(tmp_path / tile_filename(tile.tile_id), schema_version=2, keypoint_geometry=None)
     back = read_tile(blob)
     assert back.attrs["schema_version"] == 2 and "keypoint_geometry" not in back.attrs
     assert_same_tile(tile, back)
