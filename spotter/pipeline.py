@@ -23,7 +23,7 @@ from spotter.mapdata import MapData
 from spotter.tiles.schema import VIEWPOINT_FIELDS, TileData, TileGraph
 from spotter.vision.facade_filter import facade_distance_keep, multiview_consistency
 from spotter.vision.features.base import Features, LocalFeatureExtractor, Matcher
-from spotter.vision.features.selection import inside_mask
+from spotter.vision.features.selection import extract_sets, inside_mask
 from spotter.vision.globaldesc import VladCodebook, get_global
 from spotter.vision.globaldesc.base import GlobalDescriptor
 from spotter.vision.lift import Lifted, LiftView, WallIndex, get_lifter
@@ -106,11 +106,13 @@ def extract_view(
     The localizer describes a query frame from its strongest `query_max_keypoints` keypoints with no mask, so the
     database describes each crop the same way: retrieval compares like with like.
     """
-    everywhere = np.ones(image.shape[:2], dtype=bool)  # "detect everything, rank by score" in every extractor
-    full = extractor.extract(image, image.shape[0] * image.shape[1], everywhere)
-    describe = full.subset(np.arange(min(len(full), cfg.features.query_max_keypoints)))
-    keep = np.arange(len(full)) if mask is None else np.flatnonzero(inside_mask(full.keypoints, mask))
-    return full.subset(keep[: cfg.features.db_max_keypoints]), describe
+
+    def choose(keypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        keep = np.arange(len(keypoints)) if mask is None else np.flatnonzero(inside_mask(keypoints, mask))
+        return keep[: cfg.features.db_max_keypoints], np.arange(min(len(keypoints), cfg.features.query_max_keypoints))
+
+    feats, describe = extract_sets(extractor, image, choose)  # every detection ranked, only these two described
+    return feats, describe
 
 
 class _Clock:

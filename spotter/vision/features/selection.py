@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
+
 import numpy as np
 
 from spotter.errors import InputError
-from spotter.vision.features.base import Features
+from spotter.vision.features.base import Features, LocalFeatureExtractor
 
 
 def check_inputs(image: np.ndarray, max_keypoints: int, mask: np.ndarray | None) -> None:
@@ -56,3 +58,16 @@ def select(
         kp, desc, sc = kp[keep], desc[keep], sc[keep]
     order = np.argsort(-sc, kind="stable")[: int(max_keypoints)]
     return Features(kp[order], l2_normalise(desc[order]), sc[order])
+
+
+def extract_sets(
+    extractor: LocalFeatureExtractor, image: np.ndarray, choose: Callable[[np.ndarray], Sequence[np.ndarray]]
+) -> list[Features]:
+    """Subsets of an image's every detection, best first: `choose(keypoints)` gives the index arrays and each becomes
+    the Features at those indices. An extractor with its own `extract_sets` (xfeat) describes only the detections
+    chosen; the others describe every one (`extract` with no cap and an all-true mask) and subset."""
+    own = getattr(extractor, "extract_sets", None)
+    if own is not None:
+        return own(image, choose)
+    full = extractor.extract(image, image.shape[0] * image.shape[1], np.ones(image.shape[:2], dtype=bool))
+    return [full.subset(idx) for idx in choose(full.keypoints)]
