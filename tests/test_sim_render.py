@@ -186,3 +186,30 @@ def test_finish_jpeg_round_trip_is_the_reversed_view_round_trip():
     got = app.finish(rgb)
     assert ok and got.flags.c_contiguous and not np.array_equal(got, before_jpeg)
     np.testing.assert_array_equal(got, want)
+
+
+def test_cast_shadows_darken_exactly_the_lower_band_of_a_lit_wall(renderer):
+    from dataclasses import replace
+
+    from spotter.sim.appearance import Appearance
+
+    cam = _camera(0.0, -10.0, 2.5, 0.0, 10.0)  # the whole south wall, 10 m ahead
+    lit = Appearance(sun_azimuth_deg=180.0, sun_elevation_deg=30.0)  # the sun in the south lights the south wall
+    a = renderer.render(cam, lit)
+    b = renderer.render(cam, replace(lit, shadow_strength=0.5))
+    vv, uu = np.mgrid[0:240, 0:320]
+    rays = cam.rays(np.stack([uu.ravel(), vv.ravel()], 1).astype(float))  # camera z = 1: scaled by the z-depth
+    height = (cam.pose.C[2] + rays[:, 2] * a.depth.ravel()).reshape(240, 320)
+    bright = (a.instance == 0) & (a.rgb.min(axis=2) > 60)  # wall pixels whose darkening cannot round away
+    darker = bright & (b.rgb.astype(int).sum(2) < a.rgb.astype(int).sum(2))
+    assert 1000 < darker.sum() < bright.sum() - 1000
+    south = int(np.flatnonzero(np.isclose(renderer.wall_normal[:, 1], -1.0))[0])
+    # the renderer's band: a share in [0, 0.7) of each wall's height, drawn from the appearance's seed
+    band = np.random.default_rng(lit.seed).uniform(0.0, 0.7, len(renderer.wall_height))[south]
+    band *= renderer.wall_height[south]
+    assert 1.0 < band and height[darker].max() < band + 0.02 and height[bright & ~darker].min() > band - 0.02
+    assert (b.rgb[~darker & (a.instance != 0)] == a.rgb[~darker & (a.instance != 0)]).all()  # ground, sky: unlit
+    lam = float(np.clip(np.array([0.0, -1.0, 0.0]) @ lit.sun, 0, None))
+    full, shaded = lit.ambient + lit.diffuse * lam, lit.ambient + lit.diffuse * lam * 0.5
+    ratio = b.rgb[darker].astype(float) / a.rgb[darker].astype(float)
+    np.testing.assert_allclose(np.median(ratio), shaded / full, atol=0.01)

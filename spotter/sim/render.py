@@ -487,10 +487,14 @@ class Renderer:
             us_f = (np.arange(W, dtype=np.float32) - K[0, 2]) / K[0, 0]
             vs_f = (np.arange(H, dtype=np.float32) - K[1, 2]) / K[1, 1]
             ray_z = R[0, 2] * us_f[None, :] + R[1, 2] * vs_f[:, None] + np.float32(R[2, 2])
-            height = tgt.C[2] + np.where(hit, depth, 0) * ray_z  # world height of each surface point
+            # world height of each surface point (the camera's where no surface is hit), in place: the same float64
+            # values as C_z + where(hit, depth, 0) * ray_z with two full-frame temporaries fewer
+            height = np.multiply(depth, ray_z, out=np.zeros(ray_z.shape), where=hit)
+            height += tgt.C[2]
             band = np.take(shadow_h.astype(np.float32), idx)
             shadowed = hit & (band > 0) & (height < band)
-            f = np.where(shadowed, f - np.take((app.diffuse * lam * app.shadow_strength).astype(np.float32), idx), f)
+            dark = np.take((app.diffuse * lam * app.shadow_strength).astype(np.float32), idx)
+            np.subtract(f, dark, out=f, where=shadowed)  # f is np.take's own array: darkened in place
         out = cv2.multiply(tgt.rgb, cv2.merge([f, f, f]), dtype=cv2.CV_8U)  # saturating, in one pass
         cv2.copyTo(sky, (surf < 0).view(np.uint8), out)
         return out
