@@ -9,6 +9,7 @@ UTM coordinates are too large for float32 pixels maths.
 from __future__ import annotations
 
 import json
+import math
 import threading
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -407,8 +408,8 @@ class Renderer:
             if len(poly) < 3:
                 return
         uv = poly[:, :2] / poly[:, 2:3] * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
-        bx0, by0 = np.floor(uv.min(0)).astype(int)
-        bx1, by1 = np.ceil(uv.max(0)).astype(int) + 1
+        (u0, v0), (u1, v1) = uv.min(0).tolist(), uv.max(0).tolist()  # Python's floor and ceil: no small arrays
+        bx0, by0, bx1, by1 = math.floor(u0), math.floor(v0), math.ceil(u1) + 1, math.ceil(v1) + 1
         bx0, by0, bx1, by1 = max(bx0, 0), max(by0, 0), min(bx1, tgt.width), min(by1, tgt.height)
         if bx1 <= bx0 or by1 <= by0:
             return
@@ -456,7 +457,8 @@ class Renderer:
         # np.copyto(where=), which is itself faster than boolean fancy indexing
         mask = m.view(np.uint8)
         cv2.copyTo(inv.astype(np.float32), mask, buf)
-        cv2.copyTo(patch[:, :, :3], mask, tgt.rgb[by0:by1, bx0:bx1])
+        # the colour channels by cvtColor: a strided view of them would be copied more slowly on its way into OpenCV
+        cv2.copyTo(cv2.cvtColor(patch, cv2.COLOR_RGBA2RGB), mask, tgt.rgb[by0:by1, bx0:bx1])
         cv2.copyTo(np.full(m.shape, instance, np.int32), mask, tgt.instance[by0:by1, bx0:bx1])
         cv2.copyTo(np.full(m.shape, surface, np.int32), mask, tgt.surface[by0:by1, bx0:bx1])
 
