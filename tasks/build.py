@@ -6,6 +6,8 @@ Zarr file under the catalog's staging/ and returns its checksum and counts; the 
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import json
 import time
 import uuid
@@ -26,6 +28,29 @@ from spotter.eval.landmarks import error_histogram, tile_landmark_errors
 from spotter.geo import TileKey
 from spotter.imagery.base import Viewpoint
 from spotter.region import RegionSpec, load_city, load_map, make_region_provider, map_for_build
+
+# glibc's mallopt parameters (malloc.h) and the values a build worker runs with
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+KEEP_FREED_BYTES = 256 * 2**20
+MMAP_THRESHOLD_BYTES = 32 * 2**20
+
+
+@lru_cache(maxsize=1)
+def keep_freed_memory() -> bool:
+    """Have glibc's malloc keep freed memory for reuse (trim above 256 MB, mmap only above 32 MB), once per process;
+    False where the C library has no mallopt or refuses.
+
+    A tile's stages allocate and free full-frame arrays by the dozen per crop (render buffers, shading, masks,
+    heatmaps: 1-3 MB each). By default glibc hands such blocks back to the kernel on free, and every new one is
+    mapped afresh and page-faulted in, which on the build machines cost more than the arithmetic: the renderer's
+    shading took 21.8 against 9.9 ms per crop with the memory kept. A worker's resident size may stay up to
+    256 MB above what it uses.
+    """
+    try:
+        mallopt = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(M_TRIM_THRESHOLD, KEEP_FREED_BYTES)) & bool(mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES))
 
 
 def viewpoints_to_params(viewpoints: list[Viewpoint]) -> list[dict[str, Any]]:
@@ -61,6 +86,7 @@ def build_one_tile(
     For a simulated region it also returns the histogram of its landmarks' distances to the true walls.
     """
     start, cpu_start = time.perf_counter(), time.process_time()  # a fresh worker's first imports count too
+    keep_freed_memory()
     from spotter.pipeline import build_tile
     from spotter.tiles.store import write_tile
     from spotter.tiling import tile_graph
