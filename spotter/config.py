@@ -153,7 +153,12 @@ class LocalizerConfig:
     # (docs/bench/localize-honest.json measures the change together with the four settings below)
     sigma_q_odo_m: float = 0.2
     procrustes_pairs: int = 5
-    procrustes_min_span_m: float = 5.0
+    # not the paper's 5 m (the `paper` profile keeps it): the pairs must span this much odometry path. A walker at
+    # 1.3 m/s covers 5 m in about 19 frames, and old-town runs of PnP positions are shorter, so before the fit the
+    # filter stood still while its user walked (30 % of old-town frames on tests/test_localize_seeds.py's sequences);
+    # consecutive PnP positions against the same viewpoints share most of their error, so a short span fits R_odo
+    # well enough, and the window refit corrects it (docs/bench/oldtown-diagnosis.json)
+    procrustes_min_span_m: float = 1.5
     # not in the paper (which fits R_odo once from the first pairs, then freezes it; 0 here): refit R_odo on every
     # new pair over the pairs of the last `odometry_window_m` of odometry path, dropping pairs that lie farther than
     # `odometry_inlier_m` from the fit (a PnP lock on a look-alike facade), so the odometry's heading drift is followed

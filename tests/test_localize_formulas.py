@@ -126,7 +126,7 @@ def test_procrustes_recovers_known_rotation():
 
 
 def test_odometry_aligner_fits_after_five_pairs_over_five_metres_then_freezes_with_no_window():
-    al = OdometryAligner(dataclasses.replace(CFG, odometry_window_m=0.0))  # the paper's rule
+    al = OdometryAligner(dataclasses.replace(CFG, odometry_window_m=0.0, procrustes_min_span_m=5.0))  # the paper's rule
     R_true = _rot(-60.0)
     world0 = np.array([1000.0, 2000.0])
     for k in range(6):
@@ -187,11 +187,16 @@ def test_odometry_aligner_follows_heading_drift_over_its_window():
 
 
 def test_odometry_aligner_waits_for_span():
-    al = OdometryAligner(CFG)
+    al = OdometryAligner(CFG)  # 5 pairs spanning 1.5 m of odometry path
+    R_true = _rot(40.0)
     for _ in range(8):
-        al.step(0.5, 0.0)
-        al.add_fix(al.odo_pos.copy())
-    assert al.rotation is None  # 3.5 m of motion between first and last pair
+        al.step(0.2, 0.0)
+        al.add_fix(R_true @ al.odo_pos)
+    assert al.rotation is None  # 8 pairs, but 1.4 m of motion between the first and the last
+    al.step(0.2, 0.0)
+    al.add_fix(R_true @ al.odo_pos)
+    assert al.rotation is not None  # 1.6 m
+    assert _angle_deg(al.rotation) == pytest.approx(40.0, abs=1e-9)
 
 
 def test_gps_heading_walking_east_and_trust():

@@ -1,8 +1,8 @@
 """The 2D position Kalman filter of the paper (state: easting, northing) and the odometry-to-UTM alignment.
 
 Predict: random walk, GPS-directed, or odometry rotated into UTM by a Procrustes fit (at least 5 PnP–odometry
-pairs spanning 5 m; the paper fits it once, this project refits it robustly over a sliding window). Update: a PnP
-position with σ_r = clip(3·RMSE/√N, 2, 50).
+pairs spanning `procrustes_min_span_m` of odometry path: 5 m in the paper, 1.5 m by default; the paper fits it once,
+this project refits it robustly over a sliding window). Update: a PnP position with σ_r = clip(3·RMSE/√N, 2, 50).
 """
 
 from __future__ import annotations
