@@ -210,19 +210,19 @@ def layouts(tmp_path_factory):
 
 
 # measured values of the targets not met today, per (test, layout); a strict xfail fails the day its target is met
-# (measured 2026-12-16 at bc58855 on an AMD EPYC, CI: each over its layout's 4 sequences, 240 frames; the module
-# printed each layout's summary)
+# (measured 2026-12-22 at 8ae6859 on an AMD EPYC: each over its layout's 4 sequences, 240 frames; the module printed
+# each layout's summary, docs/bench/localize-seeds.txt)
 NOT_MET: dict[tuple[str, str], str] = {
     ("free_r10", "eixample"): "issue 15: GPS-free R@10 m 0.588 pooled over 240 frames from the σ-30 first fix "
-    "(target 0.90; per sequence 0.33 / 0.42 / 0.83 / 0.77; mean APE 11.70 m)",
-    ("free_r10", "oldtown"): "issue 15: GPS-free R@10 m 0.396 pooled over 240 frames from the σ-30 first fix "
-    "(target 0.90; per sequence 0.00 / 0.00 / 0.75 / 0.83; mean APE 40.96 m)",
+    "(target 0.90; per sequence 0.33 / 0.42 / 0.83 / 0.77; mean APE 11.47 m)",
+    ("free_r10", "oldtown"): "issue 15: GPS-free R@10 m 0.429 pooled over 240 frames from the σ-30 first fix "
+    "(target 0.90; per sequence 0.00 / 0.00 / 0.75 / 0.97; mean APE 33.69 m)",
     ("free_kept", "oldtown"): "issue 15: the GPS-free track from the σ-30 first fix was lost on 2 of 4 sequences "
-    "(seq_000 and seq_001 never within 10 m, mean APE 82.2 and 63.5 m)",
+    "(seq_000 and seq_001 never within 10 m, mean APE 59.8 and 63.5 m)",
     ("gps_r5", "eixample"): "issue 15: SpotterGPS R@5 m 0.625 at σ 0 pooled over 240 frames (target 0.85; mean APE "
-    "5.32 m against 6.43 m of the recorded GPS fixes)",
-    ("gps_r5", "oldtown"): "issue 15: SpotterGPS R@5 m 0.367 at σ 0 pooled over 240 frames (target 0.85; mean APE "
-    "10.16 m against 13.87 m of the recorded GPS fixes)",
+    "5.28 m against 6.43 m of the recorded GPS fixes)",
+    ("gps_r5", "oldtown"): "issue 15: SpotterGPS R@5 m 0.717 at σ 0 pooled over 240 frames (target 0.85; mean APE "
+    "7.24 m against 13.87 m of the recorded GPS fixes; why: benchmarks/bench_oldtown_diagnosis.py)",
 }
 
 
@@ -256,9 +256,9 @@ def test_the_gps_free_runs_start_from_the_first_fix_of_the_sigma30_variant(layou
 
 @pytest.mark.xfail(
     strict=True,
-    reason="issue 15: SpotterGPS mean APE 25.35 m at σ 30 against 7.74 m at σ 0 pooled over 960 frames of both layouts "
-    "(3.28x, target 1.3x; Eixample 27.92 vs 5.32 m, old town 22.78 vs 10.16 m; bc58855 on an AMD EPYC): on 5 of the 8 "
-    "sequences the σ-30 run holds R@10 m 0.00-0.35",
+    reason="issue 15: SpotterGPS mean APE 24.19 m at σ 30 against 6.26 m at σ 0 pooled over 960 frames of both layouts "
+    "(3.86x, target 1.3x; Eixample 27.79 vs 5.28 m, old town 20.58 vs 7.24 m; 8ae6859 on an AMD EPYC): on 5 of the 8 "
+    "sequences the σ-30 run holds R@10 m 0.00-0.32",
 )
 def test_spotter_gps_mean_ape_at_sigma30_at_most_1_3_times_sigma0_pooled(both):
     s0 = sum(lay.ape_sum("gps0") for lay in both) / sum(lay.with_estimate("gps0") for lay in both)
