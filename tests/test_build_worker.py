@@ -1,4 +1,5 @@
-"""A build worker keeps freed memory for reuse: full-frame temporaries stop costing page faults."""
+"""A build worker keeps freed memory for reuse (full-frame temporaries stop costing page faults) and gives OpenCV its
+share of the cores."""
 
 from __future__ import annotations
 
@@ -38,3 +39,17 @@ def test_keep_freed_memory_stops_the_page_faults_of_reallocated_blocks():
     # 8 x 1024 pages, half were here (some blocks come from memory still held); kept, none
     assert plain > 10 * 8 * 1024 / 4
     assert kept < 100
+
+
+def test_opencv_gets_the_workers_share_of_the_cores(monkeypatch):
+    import cv2
+
+    from spotter.tasks.build import opencv_threads
+
+    before = cv2.getNumThreads()
+    try:
+        for share in (1, 3):
+            monkeypatch.setenv("SPOTTER_TORCH_THREADS", str(share))
+            assert opencv_threads() == share == cv2.getNumThreads()
+    finally:
+        cv2.setNumThreads(before)
