@@ -418,14 +418,18 @@ class Renderer:
         d = float(n_world @ (top_left - C))
         if abs(d) < 1e-9:
             return
-        us = (np.arange(bx0, bx1, dtype=np.float32) - K[0, 2]) / K[0, 0]
-        vs = (np.arange(by0, by1, dtype=np.float32) - K[1, 2]) / K[1, 1]
+        fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
         a, b, c = n_cam[0] / d, n_cam[1] / d, np.float32(n_cam[2] / d)
         zmax = z_range[1] if z_range else self.far
         buf = tgt.inv_z[by0:by1, bx0:bx1]
-        low, top = _plane_range(float(a), float(b), float(c), us, vs)
+        # the bounds from the pixel grid's first and last rays (the float64 values us and vs below hold there), so
+        # that a hidden quad (about half of them) is skipped before any per-pixel array is made
+        u_ends, v_ends = ((bx0 - cx) / fx, (bx1 - 1 - cx) / fx), ((by0 - cy) / fy, (by1 - 1 - cy) / fy)
+        low, top = _plane_range(float(a), float(b), float(c), u_ends, v_ends)
         if top < 1.0 / zmax or top <= float(buf.min()):  # no pixel can pass the tests below: skip their passes
             return
+        us = (np.arange(bx0, bx1, dtype=np.float32) - K[0, 2]) / K[0, 0]
+        vs = (np.arange(by0, by1, dtype=np.float32) - K[1, 2]) / K[1, 1]
         inv = a * us[None, :] + b * vs[:, None]
         inv += c  # in place: the same sums as (a u + b v) + c, one [h, w] float64 temporary fewer
         m = inv > buf
@@ -522,16 +526,15 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
-def _plane_range(a: float, b: float, c: float, us: np.ndarray, vs: np.ndarray) -> tuple[float, float]:
-    """Lower and upper bounds of a * u + b * v + c over the grid us x vs: the affine extremes lie at corners; padded
-    by 1e-9 of the terms' size, far above the rounding of the per-pixel float64 sums they bound."""
-    au = (a * float(us[0]), a * float(us[-1]))
-    bv = (b * float(vs[0]), b * float(vs[-1]))
-    size = (
-        abs(c)
-        + abs(a) * max(abs(float(us[0])), abs(float(us[-1])))
-        + abs(b) * max(abs(float(vs[0])), abs(float(vs[-1])))
-    )
+def _plane_range(
+    a: float, b: float, c: float, u_ends: tuple[float, float], v_ends: tuple[float, float]
+) -> tuple[float, float]:
+    """Lower and upper bounds of a * u + b * v + c over a grid of u from u_ends[0] to u_ends[1] and v likewise: the
+    affine extremes lie at corners; padded by 1e-9 of the terms' size, far above the rounding of the per-pixel
+    float64 sums they bound."""
+    au = (a * u_ends[0], a * u_ends[1])
+    bv = (b * v_ends[0], b * v_ends[1])
+    size = abs(c) + abs(a) * max(abs(u_ends[0]), abs(u_ends[1])) + abs(b) * max(abs(v_ends[0]), abs(v_ends[1]))
     return c + min(au) + min(bv) - 1e-9 * size, c + max(au) + max(bv) + 1e-9 * size
 
 
