@@ -2,9 +2,10 @@
 
 Not a test. Per layout (default: oldtown, eixample) this makes, through the CLI as tests/test_localize_seeds.py does,
 the `typical` city (seed 0), that test's small database (SMALL_BUILD below; `--spacing` changes its viewpoint
-spacing) and sequence sets of 12 s at 5 FPS, 480x270, with the paper suite's GPS model of the layout (`--sets
-SEED:COUNT,...`; default 7:4, the test's own four, and 11:8, eight held-out ones), all kept under --work so a later
-run only localizes. Then SpotterGPS runs on the
+spacing, `--canyon-spacing` samples street canyons more densely: `sampling.canyon_spacing_m`, 0 = off as the test's
+30 m database was built) and sequence sets of 12 s at 5 FPS, 480x270, with the paper suite's GPS model of the
+layout (`--sets SEED:COUNT,...`; default 7:4, the test's own four, and 11:8, eight held-out ones), all kept under
+--work so a later run only localizes. Then SpotterGPS runs on the
 recorded GPS (σ 0) once per variant (`--variants NAME=JSON`, localizer overrides on the default profile; the
 variants of one sequence share one FrameMemo, so features, verifications and poses are computed once), and every
 frame falls in one class:
@@ -23,8 +24,10 @@ whether the truth lay inside the search window, the distance from the truth to t
 whether that viewpoint's position was among the candidates matched, and the best candidate's homography inliers (a
 PnP needs `min_pnp_inliers`; the engine's `_attempt` and `_match` are wrapped on the instance to record them).
 Run: .venv/bin/python benchmarks/bench_oldtown_diagnosis.py --work /tmp/oldtown-diag
-     [--layouts oldtown eixample] [--sets 7:4,11:8] [--spacing 30] [--out docs/bench/oldtown-diagnosis.json]
-(docs/bench/oldtown-diagnosis-dense.json: --layouts oldtown --spacing 15, a database with viewpoints every 15 m.)
+     [--layouts oldtown eixample] [--sets 7:4,11:8] [--spacing 30] [--canyon-spacing 0 [--canyon-facade 8]]
+     [--out docs/bench/oldtown-diagnosis.json]
+(docs/bench/oldtown-diagnosis-dense.json: --layouts oldtown --spacing 15, a database with viewpoints every 15 m;
+docs/bench/oldtown-diagnosis-canyon.json: --canyon-spacing 15, every 15 m on edges a median under 8 m from a facade.)
 """
 
 from __future__ import annotations
@@ -81,22 +84,27 @@ def _cli(*args) -> None:
             raise RuntimeError(f"spotter {' '.join(map(str, args))} exited {exc.code}") from exc
 
 
-def build_settings(spacing_m: float) -> dict:
-    """SMALL_BUILD with viewpoints every `spacing_m` (de-duplicated within half of it, at most 15 m)."""
+def build_settings(spacing_m: float, canyon_spacing_m: float = 0.0, canyon_facade_m: float = 8.0) -> dict:
+    """SMALL_BUILD with viewpoints every `spacing_m` (de-duplicated within half of it, at most 15 m), every
+    `canyon_spacing_m` in street canyons (0: off)."""
     sampling = SMALL_BUILD["sampling"] | {"spacing_m": spacing_m, "dedup_radius_m": min(15.0, spacing_m / 2.0)}
+    sampling |= {"canyon_spacing_m": canyon_spacing_m} | (
+        {"canyon_facade_m": canyon_facade_m} if canyon_spacing_m else {}
+    )
     return SMALL_BUILD | {"sampling": sampling}
 
 
-def catalog_name(spacing_m: float) -> str:
-    return "catalog" if spacing_m == 30.0 else f"catalog-s{spacing_m:g}"
+def catalog_name(spacing_m: float, canyon_spacing_m: float = 0.0, canyon_facade_m: float = 8.0) -> str:
+    name = "catalog" if spacing_m == 30.0 else f"catalog-s{spacing_m:g}"
+    return name + (f"-c{canyon_spacing_m:g}f{canyon_facade_m:g}" if canyon_spacing_m else "")
 
 
-def prepare(work: Path, layout: str, sets: list[tuple[int, int]], spacing_m: float) -> Path:
-    """The layout's city, small database (viewpoints every `spacing_m`) and sequence sets under work/layout (made
-    once)."""
+def prepare(work: Path, layout: str, sets: list[tuple[int, int]], settings: dict, catalog: str) -> Path:
+    """The layout's city, small database (`settings`, in work/layout/`catalog`) and sequence sets under work/layout
+    (made once)."""
     gps, root = LAYOUTS[layout], work / layout
-    city, cat = root / "city", root / catalog_name(spacing_m)
-    conf = root / f"small-{catalog_name(spacing_m)}.yaml"
+    city, cat = root / "city", root / catalog
+    conf = root / f"small-{catalog}.yaml"
     root.mkdir(parents=True, exist_ok=True)
     if not (city / "city.json").exists():
         _cli("sim", "city", "--layout", layout, "--seed", 0, "--out", city)
@@ -109,7 +117,7 @@ def prepare(work: Path, layout: str, sets: list[tuple[int, int]], spacing_m: flo
                 "--multipath" if gps["multipath"] else "--no-multipath", "--gps-hz", gps["hz"], "--out", seqs,
             )  # fmt: skip
     if not (cat / "catalog.json").exists():
-        conf.write_text(json.dumps(build_settings(spacing_m)))  # JSON is YAML
+        conf.write_text(json.dumps(settings))  # JSON is YAML
         _cli("build", "--region", city, "--imagery", "sim", "--catalog", cat, "--workers", 1, "--config", conf)
     return root
 
@@ -246,20 +254,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--layouts", nargs="+", default=["oldtown", "eixample"], choices=sorted(LAYOUTS))
     ap.add_argument("--sets", default="7:4,11:8", help="sequence sets as SEED:COUNT,...")
     ap.add_argument("--spacing", type=float, default=30.0, help="database viewpoint spacing (m), SMALL_BUILD's 30")
+    ap.add_argument("--canyon-spacing", type=float, default=0.0, help="viewpoint spacing (m) in street canyons, 0 off")
+    ap.add_argument("--canyon-facade", type=float, default=8.0, help="median facade distance (m) of a canyon edge")
     ap.add_argument("--variants", nargs="*", default=None, help="NAME=JSON localizer overrides (default: before/after)")
     ap.add_argument("--out", type=Path, default=Path("docs/bench/oldtown-diagnosis.json"))
     args = ap.parse_args(argv)
     sets = [(int(s), int(c)) for s, c in (item.split(":") for item in args.sets.split(","))]
     variants = VARIANTS if args.variants is None else dict(v.split("=", 1) for v in args.variants)
     variants = {k: json.loads(v) if isinstance(v, str) else v for k, v in variants.items()}
+    settings = build_settings(args.spacing, args.canyon_spacing, args.canyon_facade)
+    catalog = catalog_name(args.spacing, args.canyon_spacing, args.canyon_facade)
     out: dict = {
-        "build": build_settings(args.spacing),
+        "build": settings,
         "sets": [f"seed {s}, {c} sequences" for s, c in sets],
         "variants": variants,
     }
     for layout in args.layouts:
-        root = prepare(args.work, layout, sets, args.spacing)
-        store = TileStore.open(root / catalog_name(args.spacing))
+        root = prepare(args.work, layout, sets, settings, catalog)
+        store = TileStore.open(root / catalog)
         index = store.index([t.tile_id for t in store.scan()])
         viewpoints = index.xy[index.n_keypoints >= SpotterConfig().localizer.min_homography_inliers]
         out[layout] = {"viewpoints": len(viewpoints)}

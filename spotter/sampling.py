@@ -1,6 +1,10 @@
 """Viewpoint sampling on the street graph (paper III-A1): a sample every `spacing_m` along each edge,
 one at every intersection, duplicates merged, and 4 (segments) or 8 (intersections) view headings.
 
+Street canyons (not in the paper): an edge whose centreline lies a median under `canyon_facade_m` from the nearest
+mapped building footprint is sampled every `canyon_spacing_m` instead, because in narrow streets a query 15 m from
+the nearest viewpoint rarely reaches the 20 homography inliers a PnP needs (README, issue 15).
+
 Sample ids hash the EPSG code and the rounded position only, so a re-run or a refresh of the same map
 yields the same ids and a changed road yields new ones; that is what lets a refresh diff old and new.
 """
@@ -24,6 +28,7 @@ from spotter.mapdata import MapData
 
 TANGENT_HALF_M = 2.0  # half-length of the chord that measures the road direction at a sample
 MIN_DEDUP_RADIUS_M = 1.5  # kept samples farther apart than sqrt(2) m never round to the same metre cell
+CANYON_PROBE_M = 5.0  # step of the centreline points whose median facade distance classifies an edge
 
 
 @dataclass(frozen=True)
@@ -54,9 +59,48 @@ def sample_road_graph(map: MapData, cfg: SamplingConfig) -> list[Sample]:
             f"sampling.dedup_radius_m must be >= {MIN_DEDUP_RADIUS_M} m (sample ids round positions to 1 m), "
             f"got {cfg.dedup_radius_m}"
         )
+    if cfg.canyon_spacing_m < 0:
+        raise InputError(f"sampling.canyon_spacing_m must be positive or 0 (off), got {cfg.canyon_spacing_m}")
+    if cfg.canyon_spacing_m > 0 and cfg.canyon_facade_m <= 0:
+        raise InputError(f"sampling.canyon_facade_m must be positive, got {cfg.canyon_facade_m}")
     g = map.roads
-    candidates = _intersection_samples(g, map.epsg) + _edge_samples(g, map.epsg, cfg.spacing_m)
-    return _deduplicate(candidates, cfg.dedup_radius_m)
+    canyons = _canyon_edges(map, cfg.canyon_facade_m) if cfg.canyon_spacing_m > 0 else set()
+    edges = _edge_samples(g, map.epsg, cfg.spacing_m, canyons, cfg.canyon_spacing_m)
+    radii = [
+        min(cfg.dedup_radius_m, cfg.canyon_spacing_m / 2.0) if s.edge in canyons else cfg.dedup_radius_m for s in edges
+    ]
+    nodes = _intersection_samples(g, map.epsg)
+    return _deduplicate(nodes + edges, np.array([cfg.dedup_radius_m] * len(nodes) + radii))
+
+
+def _ordered_edges(g: nx.Graph) -> list[tuple]:
+    """The graph's edges as (first, second) node pairs in string order, sorted: the same for either direction."""
+    return sorted(((a, b) if str(a) <= str(b) else (b, a) for a, b in g.edges), key=lambda e: (str(e[0]), str(e[1])))
+
+
+def _probe_offsets(length: float, step: float) -> np.ndarray:
+    """Offsets every `step` metres centred on an edge of `length`, so that both directions give the same points."""
+    count = int(math.floor(length / step))
+    return (length - count * step) / 2.0 + step * np.arange(count + 1)
+
+
+def _canyon_edges(map: MapData, facade_m: float) -> set[tuple[str, str]]:
+    """Edges (sorted node ids) whose centreline points lie a median under `facade_m` from the nearest footprint."""
+    if not map.buildings:
+        return set()
+    tree = shapely.STRtree([b.footprint for b in map.buildings])
+    out = set()
+    for nu, nv in _ordered_edges(map.roads):
+        line = edge_line(map.roads, nu, nv)
+        if line.length <= 0:
+            continue
+        probes = shapely.line_interpolate_point(line, _probe_offsets(line.length, CANYON_PROBE_M))
+        (index, _), dist = tree.query_nearest(probes, return_distance=True, all_matches=False)
+        nearest = np.full(len(probes), np.inf)
+        nearest[index] = dist
+        if float(np.median(nearest)) < facade_m:
+            out.add((str(nu), str(nv)))
+    return out
 
 
 def viewpoints_for(
@@ -124,33 +168,34 @@ def _intersection_samples(g: nx.Graph, epsg: int) -> list[Sample]:
     return out
 
 
-def _edge_samples(g: nx.Graph, epsg: int, spacing: float) -> list[Sample]:
-    """Samples every `spacing` metres, centred on the edge so that both directions give the same points."""
-    ordered = sorted(((a, b) if str(a) <= str(b) else (b, a) for a, b in g.edges), key=lambda e: (str(e[0]), str(e[1])))
+def _edge_samples(
+    g: nx.Graph, epsg: int, spacing: float, canyons: set[tuple[str, str]], canyon_spacing: float
+) -> list[Sample]:
+    """Samples every `spacing` metres (`canyon_spacing` on `canyons` edges), centred on the edge so that both
+    directions give the same points."""
     out = []
-    for nu, nv in ordered:
+    for nu, nv in _ordered_edges(g):
         u, v = str(nu), str(nv)
         line = edge_line(g, nu, nv)
         length = line.length
         if length <= 0:
             continue
-        count = int(math.floor(length / spacing))
-        start = (length - count * spacing) / 2.0
-        for k in range(count + 1):
-            at = start + k * spacing
+        for at in _probe_offsets(length, canyon_spacing if (u, v) in canyons else spacing).tolist():
             p = line.interpolate(at)
             out.append(Sample(sample_id_for(epsg, p.x, p.y), p.x, p.y, _road_heading(line, at), False, (u, v), at))
     return out
 
 
-def _deduplicate(candidates: list[Sample], radius: float) -> list[Sample]:
-    """Greedy suppression in priority order: intersections (busiest first), then edge samples in edge order."""
+def _deduplicate(candidates: list[Sample], radius: np.ndarray) -> list[Sample]:
+    """Greedy suppression in priority order: intersections (busiest first), then edge samples in edge order; two
+    samples merge when closer than the smaller of their radii."""
     if not candidates:
         return candidates
     pts = shapely.points([(s.easting, s.northing) for s in candidates])
-    left, right = shapely.STRtree(pts).query(pts, predicate="dwithin", distance=radius)
+    left, right = shapely.STRtree(pts).query(pts, predicate="dwithin", distance=float(radius.max()))
+    close = shapely.distance(pts[left], pts[right]) <= np.minimum(radius[left], radius[right])
     neighbours: dict[int, list[int]] = {}
-    for a, b in zip(left.tolist(), right.tolist(), strict=True):
+    for a, b in zip(left[close].tolist(), right[close].tolist(), strict=True):
         if a != b:
             neighbours.setdefault(a, []).append(b)
     removed = np.zeros(len(candidates), bool)

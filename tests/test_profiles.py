@@ -21,6 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # the paper profile, written out from Sections III-IV of the paper (and the stand-ins named in spotter.profiles)
 EXPECTED_PAPER = {
+    "sampling": {"canyon_spacing_m": 0.0},
     "features": {"backend": "xfeat", "matcher": "lightglue", "db_max_keypoints": 10_000, "query_max_keypoints": 1024},
     "global_desc": {"backend": "vlad", "clusters": 64, "pca_dim": 0},
     "lift": {"mask": "sim", "depth": "sim", "max_neighbours": 0, "register_map": False},
