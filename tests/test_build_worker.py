@@ -13,7 +13,7 @@ SCRIPT = textwrap.dedent(
     """
     import resource
     import numpy as np
-    from spotter.tasks.build import keep_freed_memory
+    from spotter.worker_settings import keep_freed_memory
 
     def faults():
         before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
@@ -44,7 +44,7 @@ def test_keep_freed_memory_stops_the_page_faults_of_reallocated_blocks():
 def test_opencv_gets_the_workers_share_of_the_cores(monkeypatch):
     import cv2
 
-    from spotter.tasks.build import opencv_threads
+    from spotter.worker_settings import opencv_threads
 
     before = cv2.getNumThreads()
     try:
