@@ -2,10 +2,10 @@
 
 Not a test. Per layout (default: oldtown, eixample) this makes, through the CLI as tests/test_localize_seeds.py does,
 the `typical` city (seed 0), that test's small database (SMALL_BUILD below; `--spacing` changes its viewpoint
-spacing, `--canyon-spacing` samples street canyons more densely: `sampling.canyon_spacing_m`, 0 = off as the test's
-30 m database was built) and sequence sets of 12 s at 5 FPS, 480x270, with the paper suite's GPS model of the
-layout (`--sets SEED:COUNT,...`; default 7:4, the test's own four, and 11:8, eight held-out ones), all kept under
---work so a later run only localizes. Then SpotterGPS runs on the
+spacing, `--canyon-spacing` samples street canyons more densely: `sampling.canyon_spacing_m`, default 0 = off, the
+uniform spacing of docs/bench/oldtown-diagnosis.json) and sequence sets of 12 s at 5 FPS, 480x270, with the paper
+suite's GPS model of the layout (`--sets SEED:COUNT,...`; default 7:4, the test's own four, and 11:8, eight held-out
+ones), all kept under --work so a later run only localizes. Then SpotterGPS runs on the
 recorded GPS (σ 0) once per variant (`--variants NAME=JSON`, localizer overrides on the default profile; the
 variants of one sequence share one FrameMemo, so features, verifications and poses are computed once), and every
 frame falls in one class:
@@ -50,6 +50,8 @@ from spotter.localize.memo import FrameMemo
 from spotter.localize.run import build_localizer, frame_inputs
 from spotter.localize.sequence import read_ground_truth, read_sequence
 from spotter.localize.tilestore import TileStore
+from spotter.sampling import canyon_edges
+from spotter.sim.city import load_region
 
 LAYOUTS = {"eixample": GPS_MEDIUM, "oldtown": GPS_POOR}
 # tests/test_localize_seeds.py's SMALL_BUILD: 30 m spacing, 4 views everywhere, 480x360 crops, 1024 keypoints
@@ -275,6 +277,10 @@ def main(argv: list[str] | None = None) -> int:
         index = store.index([t.tile_id for t in store.scan()])
         viewpoints = index.xy[index.n_keypoints >= SpotterConfig().localizer.min_homography_inliers]
         out[layout] = {"viewpoints": len(viewpoints)}
+        if args.canyon_spacing:  # the street canyons of the map the build received (the city's mapped map)
+            mapped = load_region(str(root / "city")).mapped
+            canyons = canyon_edges(mapped, args.canyon_facade)
+            out[layout]["canyon_edges"] = {"canyons": len(canyons), "edges": mapped.roads.number_of_edges()}
         for seed, count in sets:
             folders = sorted(p.parent for p in (root / f"seqs-{seed}").glob("*/frames.csv"))[:count]
             memos = {f.name: FrameMemo() for f in folders}

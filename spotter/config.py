@@ -32,7 +32,7 @@ class SamplingConfig:
     # street canyons: an edge whose centreline lies a median < canyon_facade_m from the nearest mapped footprint is
     # sampled every canyon_spacing_m (0: off, the paper's uniform spacing_m), its samples merged within
     # min(dedup_radius_m, canyon_spacing_m / 2)
-    canyon_spacing_m: float = 0.0
+    canyon_spacing_m: float = 15.0
     canyon_facade_m: float = 8.0
 
 

@@ -64,7 +64,7 @@ def sample_road_graph(map: MapData, cfg: SamplingConfig) -> list[Sample]:
     if cfg.canyon_spacing_m > 0 and cfg.canyon_facade_m <= 0:
         raise InputError(f"sampling.canyon_facade_m must be positive, got {cfg.canyon_facade_m}")
     g = map.roads
-    canyons = _canyon_edges(map, cfg.canyon_facade_m) if cfg.canyon_spacing_m > 0 else set()
+    canyons = canyon_edges(map, cfg.canyon_facade_m) if cfg.canyon_spacing_m > 0 else set()
     edges = _edge_samples(g, map.epsg, cfg.spacing_m, canyons, cfg.canyon_spacing_m)
     radii = [
         min(cfg.dedup_radius_m, cfg.canyon_spacing_m / 2.0) if s.edge in canyons else cfg.dedup_radius_m for s in edges
@@ -84,7 +84,7 @@ def _probe_offsets(length: float, step: float) -> np.ndarray:
     return (length - count * step) / 2.0 + step * np.arange(count + 1)
 
 
-def _canyon_edges(map: MapData, facade_m: float) -> set[tuple[str, str]]:
+def canyon_edges(map: MapData, facade_m: float) -> set[tuple[str, str]]:
     """Edges (sorted node ids) whose centreline points lie a median under `facade_m` from the nearest footprint."""
     if not map.buildings:
         return set()

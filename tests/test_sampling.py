@@ -16,7 +16,7 @@ from spotter.errors import InputError
 from spotter.geo import tile_id
 from spotter.mapdata import Building, MapData, MapSource
 from spotter.osm import load_osm
-from spotter.sampling import _canyon_edges, edge_line, sample_id_for, sample_road_graph, viewpoints_for
+from spotter.sampling import canyon_edges, edge_line, sample_id_for, sample_road_graph, viewpoints_for
 
 CFG = SpotterConfig()
 UNIFORM = SamplingConfig(canyon_spacing_m=0.0)  # the paper's rule: every edge every spacing_m
@@ -128,8 +128,8 @@ def _positions(samples) -> dict[float, list[float]]:
 def test_narrow_streets_are_sampled_every_canyon_spacing():
     m = _map(NARROW_WIDE, BLOCKS)
     cfg = SamplingConfig(spacing_m=30.0, canyon_spacing_m=15.0, canyon_facade_m=8.0)
-    assert _canyon_edges(m, 8.0) == {("a", "b")}  # median facade distance 5 m < 8 m; the wide street's is 15 m
-    assert _canyon_edges(m, 5.0) == set()  # 5 m is not below 5 m
+    assert canyon_edges(m, 8.0) == {("a", "b")}  # median facade distance 5 m < 8 m; the wide street's is 15 m
+    assert canyon_edges(m, 5.0) == set()  # 5 m is not below 5 m
     s = sample_road_graph(m, cfg)
     # narrow: 100 m = 6 x 15 m + 10 m, centred at 5, 20, ..., 95 m (15 m apart: kept, merged within 7.5 m only);
     # wide: 3 x 30 m + 10 m, centred at 5, 35, 65, 95 m
@@ -268,7 +268,7 @@ def test_helsinki_ids_identical_on_rerun(helsinki):
 
 def test_helsinki_canyons_are_sampled_every_15m(helsinki):
     m, uniform = helsinki
-    canyons = _canyon_edges(m, CANYON.canyon_facade_m)
+    canyons = canyon_edges(m, CANYON.canyon_facade_m)
     assert 0 < len(canyons) < m.roads.number_of_edges()  # a real OSM map: some streets lie between close facades
     samples = sample_road_graph(m, CANYON)
     per_edge: dict[tuple[str, str], list[float]] = {}
