@@ -58,7 +58,8 @@ SEQ_SEED = 7
 WIDTH, HEIGHT = 480, 270
 SIGMA = 30.0
 # the bench's FAST_BUILD (480x360 crops, 1024 keypoints, VLAD-16) with 4 views at intersections too and 15 m
-# de-duplication (the old town's close intersections): 352 Eixample and 408 old-town viewpoints. The query frames
+# de-duplication (the old town's close intersections): 352 Eixample and 939 old-town viewpoints (its canyon streets
+# every 15 m, sampling.canyon_spacing_m). The query frames
 # are 480x270 so that their focal length in pixels is 1.43x the crops', as 640-wide queries against the default
 # 640x640 crops (XFeat is not scale invariant beyond about an octave; 320x240 crops against 640x360 queries, 2.9x,
 # localized 2 of 60 frames by PnP)
@@ -210,19 +211,17 @@ def layouts(tmp_path_factory):
 
 
 # measured values of the targets not met today, per (test, layout); a strict xfail fails the day its target is met
-# (measured 2026-12-22 at 8ae6859 on an AMD EPYC: each over its layout's 4 sequences, 240 frames; the module printed
+# (measured 2026-12-22 at d0f56c6 on an AMD EPYC: each over its layout's 4 sequences, 240 frames; the module printed
 # each layout's summary, docs/bench/localize-seeds.txt)
 NOT_MET: dict[tuple[str, str], str] = {
     ("free_r10", "eixample"): "issue 15: GPS-free R@10 m 0.588 pooled over 240 frames from the σ-30 first fix "
     "(target 0.90; per sequence 0.33 / 0.42 / 0.83 / 0.77; mean APE 11.47 m)",
-    ("free_r10", "oldtown"): "issue 15: GPS-free R@10 m 0.429 pooled over 240 frames from the σ-30 first fix "
-    "(target 0.90; per sequence 0.00 / 0.00 / 0.75 / 0.97; mean APE 33.69 m)",
-    ("free_kept", "oldtown"): "issue 15: the GPS-free track from the σ-30 first fix was lost on 2 of 4 sequences "
-    "(seq_000 and seq_001 never within 10 m, mean APE 59.8 and 63.5 m)",
+    ("free_r10", "oldtown"): "issue 15: GPS-free R@10 m 0.571 pooled over 240 frames from the σ-30 first fix "
+    "(target 0.90; per sequence 0.00 / 0.55 / 0.75 / 0.98; mean APE 22.42 m)",
+    ("free_kept", "oldtown"): "issue 15: the GPS-free track from the σ-30 first fix was lost on 1 of 4 sequences "
+    "(seq_000 never within 10 m, mean APE 59.6 m)",
     ("gps_r5", "eixample"): "issue 15: SpotterGPS R@5 m 0.625 at σ 0 pooled over 240 frames (target 0.85; mean APE "
     "5.28 m against 6.43 m of the recorded GPS fixes)",
-    ("gps_r5", "oldtown"): "issue 15: SpotterGPS R@5 m 0.717 at σ 0 pooled over 240 frames (target 0.85; mean APE "
-    "7.24 m against 13.87 m of the recorded GPS fixes; why: benchmarks/bench_oldtown_diagnosis.py)",
 }
 
 
@@ -256,9 +255,9 @@ def test_the_gps_free_runs_start_from_the_first_fix_of_the_sigma30_variant(layou
 
 @pytest.mark.xfail(
     strict=True,
-    reason="issue 15: SpotterGPS mean APE 24.19 m at σ 30 against 6.26 m at σ 0 pooled over 960 frames of both layouts "
-    "(3.86x, target 1.3x; Eixample 27.79 vs 5.28 m, old town 20.58 vs 7.24 m; 8ae6859 on an AMD EPYC): on 5 of the 8 "
-    "sequences the σ-30 run holds R@10 m 0.00-0.32",
+    reason="issue 15: SpotterGPS mean APE 20.85 m at σ 30 against 4.46 m at σ 0 pooled over 960 frames of both layouts "
+    "(4.68x, target 1.3x; Eixample 27.79 vs 5.28 m, old town 13.90 vs 3.64 m; d0f56c6 on an AMD EPYC): on 3 of the 8 "
+    "sequences (all Eixample) the σ-30 run holds R@10 m 0.00-0.30",
 )
 def test_spotter_gps_mean_ape_at_sigma30_at_most_1_3_times_sigma0_pooled(both):
     s0 = sum(lay.ape_sum("gps0") for lay in both) / sum(lay.with_estimate("gps0") for lay in both)
