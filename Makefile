@@ -23,8 +23,8 @@ demo: $(STAMP)
 	$(BIN)/spotter demo --workdir demo-out
 
 # The default (and CI's) run: the whole suite, slow tests included (real multi-process Prefect/Dask builds,
-# fault injection, the 10 000-frame load test, end-to-end accuracy, the bench smoke suite): about 27 minutes
-# on 2 cores (a clean clone on 2026-12-16: 1382 s). `make test-fast` skips the tests marked slow.
+# fault injection, the 10 000-frame load test, end-to-end accuracy, the bench smoke suite): about 30 minutes
+# on 2 cores (a clean clone at 6f9fbc5 on an AMD EPYC, 2026-12-22: 1862 s). `make test-fast` skips the tests marked slow.
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 

@@ -33,7 +33,9 @@ TILES = (("eixample", 0), ("oldtown", 2), ("helsinki", 3))  # layout, rank by vi
     ),
 )
 def test_default_lifter_meets_the_typical_target():
-    cfg = SpotterConfig()
+    # the tiles as docs/bench/lifting-register.json measured them: every street sampled every 30 m (canyon sampling
+    # came later and changes which tile ranks where, not the lifter; with it the old town's tiles are 2.5x larger)
+    cfg = SpotterConfig().override({"sampling": {"canyon_spacing_m": 0.0}})
     errors, viewpoints = [], 0
     for layout, rank in TILES:
         city = SimCity.build(layout, seed=0, map_error="typical")
