@@ -224,6 +224,16 @@ class LocalizerConfig:
     # confirm_window_s 0: the first accepted PnP position starts the filter, as in the paper)
     confirm_window_s: float = 3.0
     confirm_radius_m: float = 5.0
+    # ... plus this many times the two positions' combined σ_r, √(σ_r1² + σ_r2²) (not in the paper; 0: the fixed
+    # radius alone). PnP from 20-40 inliers scatters by several metres (σ_r 3-6 m), so right positions 8-10 m apart
+    # never confirmed each other: on tests/test_localize_seeds.py's Eixample seq_001 at σ 30 five right ones
+    # (3.5-8.6 m off) came in 2 s and the filter started 9 s in, every frame before it reporting the 30 m fix
+    confirm_sigma_k: float = 2.0
+    # the confirmed filter starts from the two agreeing PnP positions (the pending one with its σ_r, carried by a
+    # random walk of v_max·Δt, updated with the confirming one) instead of the second alone at σ_p0 (False, the
+    # paper's σ_p0 = 20 m; the paper has no confirmation): at σ_p0 the next PnP position 39 m off passed the
+    # σ-bounded gate and pulled the filter onto a look-alike facade (the same test's Eixample seq_003 at σ 30)
+    confirm_fused_start: bool = True
     # GPS-free without a track (a start a user has, or a lost track): the search radius is 38·λ + k·σ of the
     # acquisition prior, and a first PnP position farther than that from the prior is rejected
     start_sigma_k: float = 3.0
@@ -253,6 +263,11 @@ class LocalizerConfig:
     gps_odometry_prediction: bool = True
     gps_update: bool = True
     gps_update_sigma_scale: float = 2.0
+    # GPS mode (not in the paper, whose prior is the current GPS reading; False): until the filter holds a position
+    # the prior (search window, jump gate, the reported estimate) is the GPS fixes smoothed along the walk
+    # (spotter.localize.kalman.GpsTrack). At σ 30 the current reading was a mean 41 m off on the frames before the
+    # filter started (docs/bench/localize-sigma30.json)
+    gps_prior_smoothing: bool = True
     # both modes (not in the paper): a PnP position (or, SpotterGPS, a GPS fix) whose innovation d from the predicted
     # filter exceeds k·s (s² = σ_KF² + σ², per axis) is fused with its σ grown by d / (k·s) (a Huber weight), so a
     # look-alike facade or a multipath fix tens of metres off does not drag the filter (0: every σ as it is)

@@ -87,6 +87,7 @@ PAPER: dict[str, Any] = {
         "sigma_r_ref_inliers": 0,  # σ_r = clip(3·RMSE/√N, 2, 50) alone
         "innovation_huber_k": 0.0,  # every measurement with its σ, however far off
         "sigma_q_odo_m": 0.5,  # the odometry prediction's process noise (III-B3)
+        "gps_prior_smoothing": False,  # SpotterGPS's prior is the current GPS reading (III-B4)
     },
 }
 

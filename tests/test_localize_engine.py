@@ -226,7 +226,8 @@ def test_gps_mode_localizes_a_walk(world, tile):
 def test_gps_mode_statuses_for_frames_that_cannot_localize(world, tile):
     replay = Replay()
     frames, truth = walk(world, replay, 4)
-    loc = make_localizer(tile, replay, "gps")
+    # the current fix as the prior (not the smoothed fixes, which would outvote the far one)
+    loc = make_localizer(tile, replay, "gps", cfg=LocalizerConfig(gps_prior_smoothing=False))
     k, t, img = frames[0]
     assert loc.process(FrameInput("0", t, img, None)).status == "no_prior"  # no GPS, no state yet
     black = np.zeros((360, 640, 3), np.uint8)
@@ -507,7 +508,7 @@ def test_gps_mode_drops_a_track_that_the_fixes_disown_and_reacquires(world, tile
     by two agreeing PnP positions."""
     replay = Replay()
     frames, truth = walk(world, replay, 10)
-    loc = make_localizer(tile, replay, "gps")
+    loc = make_localizer(tile, replay, "gps", cfg=LocalizerConfig(gps_prior_smoothing=False))
     out, tracking, scale = [], [], []
     for (k, t, img), C in zip(frames, truth, strict=True):
         off = 100.0 if 3 <= k < 6 else 0.0
@@ -520,3 +521,17 @@ def test_gps_mode_drops_a_track_that_the_fixes_disown_and_reacquires(world, tile
     assert all(r.easting == pytest.approx(C[0] + 100.0) for r, C in zip(out[4:6], truth[4:6], strict=True))
     assert [r.status for r in out[6:]] == ["unconfirmed"] + ["localized"] * 3
     assert math.hypot(out[-1].easting - truth[-1][0], out[-1].northing - truth[-1][1]) < 1.0
+
+
+def test_gps_mode_prior_until_the_filter_starts_is_the_smoothed_fixes(world, tile):
+    """With `gps_prior_smoothing` a frame before the filter starts reports the smoothed fixes: a fix 5 km off after
+    one at the truth (σ 5 m) moves the prior by its Huber-weighted share only, so the search still finds the place."""
+    replay = Replay()
+    frames, truth = walk(world, replay, 4)
+    loc = make_localizer(tile, replay, "gps")
+    black = np.zeros((360, 640, 3), np.uint8)
+    first = loc.process(FrameInput("0", 0.0, black, (truth[0][0], truth[0][1], 5.0)))
+    assert (first.easting, first.northing) == (truth[0][0], truth[0][1])
+    far = loc.process(FrameInput("1", 0.2, frames[1][2], (E0 + 5000, N0, 5.0)))
+    assert far.gps_easting == E0 + 5000 and abs(far.easting - truth[0][0]) < 1.0
+    assert far.status in ("unconfirmed", "localized")

@@ -30,7 +30,7 @@ def prior_of(fix, motion: GpsMotion = NO_MOTION) -> FramePrior:
 def seen(policy, state: TrackState, fin: FrameInput):
     """The first steps of a frame as the engine runs them: clock, sensor readings, the mode's prior."""
     dt, dt_succ = state.advance(fin.t)
-    state.observe(fin.t, fin.gps, fin.odo)
+    state.observe(fin.t, dt, fin.gps, fin.odo)
     return policy.observe(state, fin), dt, dt_succ
 
 
@@ -73,10 +73,19 @@ def test_track_state_clock_and_acceptance():
     assert state.kf.x == pytest.approx(post[0]) and len(state.aligner.pairs) == 1
 
 
+def test_a_confirmed_filter_starts_from_both_agreeing_positions():
+    state = TrackState.initial(CFG)
+    state.agreed = (1.0, np.array([0.0, 0.0]), 4.0)  # the pending position the second one confirmed
+    state.accept(1.2, np.array([3.0, 0.0]), 3.0, 0.0, None, CFG.sigma_p0_m, with_odometry=False, v_max_mps=2.5)
+    # P⁻ = 4² + (2.5·0.2)² = 16.25, gain 16.25 / (16.25 + 9), P⁺ = 16.25·9 / 25.25
+    assert state.kf.x == pytest.approx([3.0 * 16.25 / 25.25, 0.0])
+    assert state.kf.sigma_m == pytest.approx(math.sqrt(16.25 * 9.0 / 25.25)) and state.agreed is None
+
+
 def test_track_state_records_the_latest_fix_and_the_odometry():
     state = TrackState.initial(CFG)
-    state.observe(0.0, (10.0, 20.0, 3.0), (1.0, 0.0))
-    state.observe(0.2, None, (0.5, 0.0))
+    state.observe(0.0, 0.0, (10.0, 20.0, 3.0), (1.0, 0.0))
+    state.observe(0.2, 0.2, None, (0.5, 0.0))
     assert state.last_fix == (0.0, 10.0, 20.0, 3.0) and len(state.gps_motion.fixes) == 1
     assert state.aligner.odo_pos.tolist() == [1.5, 0.0] and state.aligner.odo_path_m == 1.5
 
@@ -95,6 +104,12 @@ def test_acquisition_needs_two_agreeing_pnp_positions(mode):
     assert state.pending is None
     assert not policy.confirmed(state, 1.0, np.array([0.0, 0.0]))
     assert not policy.confirmed(state, 1.0 + CFG.confirm_window_s + 0.1, np.array([0.0, 0.0]))  # too late
+    # PnP positions of known σ_r: the reach grows by confirm_sigma_k·√(σ1² + σ2²) = 2·5 = 10 m
+    assert not policy.confirmed(state, 10.0, np.array([0.0, 0.0]), 3.0)
+    assert policy.confirmed(state, 10.2, np.array([15.4, 0.0]), 4.0)  # 15.4 <= 0.5 + 5 + 10
+    assert state.agreed[0] == 10.0 and state.agreed[2] == 3.0  # the filter starts from both
+    assert not policy.confirmed(state, 11.0, np.array([0.0, 0.0]), 3.0)
+    assert not policy.confirmed(state, 11.2, np.array([15.6, 0.0]), 4.0)
     paper = policy_for(mode, dataclasses.replace(CFG, confirm_window_s=0.0))
     fresh = TrackState.initial(CFG)
     assert paper.confirmed(fresh, 0.0, np.array([0.0, 0.0])) and fresh.pending is None  # the first one starts it
@@ -104,7 +119,8 @@ def test_acquisition_needs_two_agreeing_pnp_positions(mode):
 
 
 def test_gps_prior_is_the_fix_or_the_latest_fix_aged_until_the_filter_exists():
-    policy, state = GpsPolicy(CFG), TrackState.initial(CFG)
+    raw = dataclasses.replace(CFG, gps_prior_smoothing=False)  # the current reading, not the smoothed fixes
+    policy, state = GpsPolicy(raw), TrackState.initial(raw)
     prior, _, _ = seen(policy, state, frame(0.0))
     assert prior.fix is None and policy.window(state, prior, 0.0) is None  # no fix yet, no filter: no prior
     prior, _, _ = seen(policy, state, frame(0.2, gps=(10.0, 20.0, 3.0)))
@@ -116,9 +132,31 @@ def test_gps_prior_is_the_fix_or_the_latest_fix_aged_until_the_filter_exists():
     state.kf = KalmanFilter2D(np.array([11.0, 20.0]), 2.0)
     prior, _, _ = seen(policy, state, frame(0.8))
     assert prior.fix is None  # the filter holds: a frame without a fix searches around it
-    held = GpsPolicy(dataclasses.replace(CFG, hold_gps_fix=True))  # the paper: the latest fix, its own σ, always
+    held = GpsPolicy(dataclasses.replace(raw, hold_gps_fix=True))  # the paper: the latest fix, its own σ, always
     prior, _, _ = seen(held, state, frame(1.0))
     assert prior.fix == (10.0, 20.0, 3.0)
+
+
+def test_gps_prior_until_the_filter_starts_is_the_smoothed_fixes():
+    policy, state = GpsPolicy(CFG), TrackState.initial(CFG)
+    prior, _, _ = seen(policy, state, frame(0.0, gps=(0.0, 0.0, 30.0)))
+    assert prior.fix == pytest.approx((0.0, 0.0, 30.0))  # the first fix as it is
+    # a frame without a fix: the walk (odometry 1 m) grows the variance by 1 m², the position stays
+    prior, _, _ = seen(policy, state, frame(0.2, odo=(0.6, 0.8)))
+    assert prior.fix == pytest.approx((0.0, 0.0, math.sqrt(901.0)))
+    # the next fix, 20 m east, after a walk of v_max·Δt = 0.5 m (no odometry), at σ = 2 × 30
+    # (gps_update_sigma_scale; within 3 s, no Huber weight): gain 901.25 / (901.25 + 3600)
+    prior, _, _ = seen(policy, state, frame(0.4, gps=(20.0, 0.0, 30.0)))
+    gain = 901.25 / (901.25 + 3600.0)
+    assert prior.fix == pytest.approx((20.0 * gain, 0.0, math.sqrt(901.25 * (1 - gain))))
+    # without odometry the walk is v_max·Δt: 0.5 m over 0.2 s
+    before = prior.fix[2]
+    prior, _, _ = seen(policy, state, frame(0.6))
+    assert prior.fix[2] == pytest.approx(math.sqrt(before**2 + 0.5**2))
+    state.kf = KalmanFilter2D(np.array([11.0, 20.0]), 2.0)  # once the filter holds: the frame's own fix, raw
+    prior, _, _ = seen(policy, state, frame(0.8, gps=(5.0, 6.0, 30.0)))
+    assert prior.fix == (5.0, 6.0, 30.0)
+    assert state.gps_track.estimate()[0] != 5.0  # the smoothed track still took it
 
 
 def test_gps_windows_by_hand():

@@ -50,6 +50,7 @@ EXPECTED_PAPER = {
         "sigma_r_ref_inliers": 0,
         "innovation_huber_k": 0.0,
         "sigma_q_odo_m": 0.5,
+        "gps_prior_smoothing": False,
     },
 }
 

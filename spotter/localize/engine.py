@@ -129,7 +129,7 @@ class Localizer:
         dt, dt_succ = st.advance(fin.t)
 
         tic = time.perf_counter()
-        st.observe(fin.t, fin.gps, fin.odo)
+        st.observe(fin.t, dt, fin.gps, fin.odo)
         prior = policy.observe(st, fin)
         prev = None if st.kf is None else st.kf.x.copy()  # the filter's position before this frame's prediction
         if st.kf is not None:
@@ -172,10 +172,11 @@ class Localizer:
             policy.rejected(st, fin.t, z)
             ms["filter"] += _ms(tic)
             return self._record(fin, "rejected_by_gate", pnp, attempt.tried, sigma_r, ms, window)
-        if st.kf is None and not policy.confirmed(st, fin.t, z):
+        if st.kf is None and not policy.confirmed(st, fin.t, z, sigma_r):
             ms["filter"] += _ms(tic)
             return self._record(fin, "unconfirmed", pnp, attempt.tried, sigma_r, ms, window)
-        st.accept(fin.t, z, sigma_r, pnp.heading_deg, post, self.cfg.sigma_p0_m, fin.odo is not None)
+        cfg = self.cfg
+        st.accept(fin.t, z, sigma_r, pnp.heading_deg, post, cfg.sigma_p0_m, fin.odo is not None, cfg.v_max_mps)
         ms["filter"] += _ms(tic)
         return self._record(fin, "localized", pnp, attempt.tried, sigma_r, ms, window)
 

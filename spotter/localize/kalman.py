@@ -132,3 +132,42 @@ class OdometryAligner:
         if self.rotation is None:
             return None
         return self.rotation @ np.array([dx, dy], dtype=np.float64)
+
+
+class GpsTrack:
+    """The GPS fixes alone, smoothed: a position filter updated with every fix (σ = `gps_update_sigma_scale` × its
+    reported σ, Huber-weighted like the engine's measurements) and predicted by a random walk of the walked
+    distance (the odometry step's length; v_max·Δt without odometry).
+
+    Not in the paper, whose SpotterGPS prior is the current GPS reading: until the visual filter holds a position the
+    prior (search window, jump gate, reported estimate) is this average. With σ = 30 m fixes the current reading was a
+    mean 41 m off on the frames before the filter started (tests/test_localize_seeds.py's sequences); the odometry's
+    step length bounds how far the user moved between fixes, so n fixes shrink the prior's σ towards 30/√n.
+    """
+
+    def __init__(self, cfg: LocalizerConfig) -> None:
+        self.cfg = cfg
+        self.kf: KalmanFilter2D | None = None
+        self._walked = 0.0  # metres the walk may have moved the position since the last predict
+
+    def step(self, dt: float, odo: tuple[float, float] | None) -> None:
+        """Advance one frame: Δt without odometry (v_max·Δt of walk), else the odometry step's length."""
+        self._walked += math.hypot(*odo) if odo is not None else self.cfg.v_max_mps * dt
+        if self.kf is not None:
+            self.kf.predict(self._walked)
+        self._walked = 0.0
+
+    def add(self, easting: float, northing: float, sigma_m: float) -> None:
+        """Fuse one GPS fix (the first starts the filter at its reported σ)."""
+        z = np.array([easting, northing])
+        if self.kf is None:
+            self.kf = KalmanFilter2D(z, sigma_m)
+            return
+        sigma = robust_sigma(self.cfg, self.kf, z, self.cfg.gps_update_sigma_scale * sigma_m)
+        self.kf.commit(*self.kf.updated(z, sigma))
+
+    def estimate(self) -> tuple[float, float, float] | None:
+        """(easting, northing, σ) of the smoothed fixes; None before the first fix."""
+        if self.kf is None:
+            return None
+        return float(self.kf.x[0]), float(self.kf.x[1]), self.kf.sigma_m

@@ -18,6 +18,7 @@ A policy keeps no state of its own: everything it changes is the track state (sp
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
@@ -114,20 +115,25 @@ class ModePolicy(ABC):
         """The gate rejected PnP position `z`: whether that loses the track (then dropped here)."""
         return False
 
-    def confirmed(self, state: TrackState, t: float, z: np.ndarray) -> bool:
-        """Acquisition: whether z agrees with the pending PnP position (within v_max·Δt + `confirm_radius_m`, at
-        most `confirm_window_s` later); if not, z becomes the pending one. Always confirmed with
-        `confirm_window_s` 0: the paper starts the filter on the first accepted localization."""
+    def confirmed(self, state: TrackState, t: float, z: np.ndarray, sigma_r_m: float = 0.0) -> bool:
+        """Acquisition: whether z (σ_r `sigma_r_m`) agrees with the pending PnP position (within v_max·Δt +
+        `confirm_radius_m` + `confirm_sigma_k`·√(σ_r1² + σ_r2²), at most `confirm_window_s` later); if not, z
+        becomes the pending one. On agreement the pending position is kept as `agreed` for the filter's start
+        (with `confirm_fused_start`). Always confirmed with `confirm_window_s` 0: the paper starts the filter on
+        the first accepted localization."""
         cfg = self.cfg
         if cfg.confirm_window_s <= 0:
             return True
         if state.pending is not None:
-            t0, z0 = state.pending
-            reach = cfg.v_max_mps * (t - t0) + cfg.confirm_radius_m
+            t0, z0, sigma0 = state.pending
+            reach = (
+                cfg.v_max_mps * (t - t0) + cfg.confirm_radius_m + cfg.confirm_sigma_k * math.hypot(sigma0, sigma_r_m)
+            )
             if t - t0 <= cfg.confirm_window_s and float(np.linalg.norm(z - z0)) <= reach:
+                state.agreed = state.pending if cfg.confirm_fused_start else None
                 state.pending = None
                 return True
-        state.pending = (t, z.copy())
+        state.pending = (t, z.copy(), float(sigma_r_m))
         return False
 
 
@@ -149,7 +155,9 @@ class GpsPolicy(ModePolicy):
     def observe(self, state: TrackState, fin: FrameInput) -> FramePrior:
         """The frame's fix (held or aged when it has none, see `aged_fix`) and the GPS motion."""
         fix = fin.gps
-        if fix is None and (state.kf is None or self.cfg.hold_gps_fix):
+        if state.kf is None and self.cfg.gps_prior_smoothing and state.gps_track.estimate() is not None:
+            fix = state.gps_track.estimate()
+        elif fix is None and (state.kf is None or self.cfg.hold_gps_fix):
             fix = self.aged_fix(state, fin.t)
         return FramePrior(fix, state.gps_motion.estimate())
 

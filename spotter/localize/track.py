@@ -14,12 +14,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from spotter.config import LocalizerConfig
-from spotter.localize.kalman import KalmanFilter2D, OdometryAligner
+from spotter.localize.kalman import GpsTrack, KalmanFilter2D, OdometryAligner
 from spotter.localize.priors import AcquisitionPrior, GpsConsistency, GpsHeading, SearchRadius
 
 Fix = tuple[float, float, float]  # a GPS fix in UTM: easting, northing, 1-σ metres
 TimedFix = tuple[float, float, float, float]  # t, easting, northing, sigma
 TimedPosition = tuple[float, np.ndarray]  # t, a PnP position (easting, northing)
+PendingPosition = tuple[float, np.ndarray, float]  # t, a PnP position, its σ_r (m)
 
 
 @dataclass
@@ -31,12 +32,14 @@ class TrackState:
       time until one localizes).
     - `heading_deg`: the camera heading of the last localized frame (reported on every frame).
     - `last_fix`: the latest GPS fix seen (t, easting, northing, σ), whatever the mode.
-    - `pending`: acquisition, a PnP position (with its time) awaiting a second one that agrees with it.
+    - `pending`: acquisition, a PnP position (with its time and σ_r) awaiting a second one that agrees with it;
+      `agreed`: the pending position a confirming one agreed with, until the filter starts from both.
     - `acquire`: GPS-free, the acquisition prior searched around while `kf` is None (None: kidnapped, or GPS mode).
     - `rejected`: GPS-free, the PnP positions the gate rejected in a row while the filter held.
     - `radius`: the adaptive search radius (λ); `aligner`: the odometry-to-UTM rotation; `gps_motion`: motion from
       the GPS fixes; `pnp_motion`: the same estimator over accepted PnP positions; `gps_check`: whether the GPS
-      fixes disown the filter.
+      fixes disown the filter; `gps_track`: the GPS fixes smoothed along the walk (GPS mode's prior until the filter
+      starts, with `gps_prior_smoothing`).
     """
 
     radius: SearchRadius
@@ -44,12 +47,14 @@ class TrackState:
     gps_motion: GpsHeading
     pnp_motion: GpsHeading
     gps_check: GpsConsistency
+    gps_track: GpsTrack
     kf: KalmanFilter2D | None = None
     t_prev: float | None = None
     t_success: float | None = None
     heading_deg: float | None = None
     last_fix: TimedFix | None = None
-    pending: TimedPosition | None = None
+    pending: PendingPosition | None = None
+    agreed: PendingPosition | None = None
     acquire: AcquisitionPrior | None = None
     rejected: list[TimedPosition] = field(default_factory=list)
 
@@ -62,6 +67,7 @@ class TrackState:
             gps_motion=GpsHeading(cfg),
             pnp_motion=GpsHeading(cfg),
             gps_check=GpsConsistency(cfg),
+            gps_track=GpsTrack(cfg),
             acquire=acquire,
         )
 
@@ -83,12 +89,15 @@ class TrackState:
         self.t_prev = t
         return dt, t - self.t_success
 
-    def observe(self, t: float, gps: Fix | None, odo: tuple[float, float] | None) -> None:
-        """Record a frame's own sensor readings: its GPS fix (the latest fix and the GPS motion) and its odometry
-        step (integrated by the aligner)."""
+    def observe(self, t: float, dt: float, gps: Fix | None, odo: tuple[float, float] | None) -> None:
+        """Record a frame's own sensor readings, `dt` after the previous frame: its GPS fix (the latest fix, the GPS
+        motion and the smoothed GPS track) and its odometry step (integrated by the aligner, walked by the GPS
+        track)."""
+        self.gps_track.step(dt, odo)
         if gps is not None:
             self.last_fix = (t, *gps)
             self.gps_motion.add(t, *gps)
+            self.gps_track.add(*gps)
         if odo is not None:
             self.aligner.step(*odo)
 
@@ -101,12 +110,13 @@ class TrackState:
         posterior: tuple[np.ndarray, np.ndarray] | None,
         sigma_p0_m: float,
         with_odometry: bool,
+        v_max_mps: float = 0.0,
     ) -> None:
-        """A frame localized at PnP position `z`: start the filter there (σ_p0) or commit the gated `posterior`,
-        pair `z` with the odometry (when the frame has odometry), extend the PnP track, end any rejected run, and
-        shrink the search radius."""
+        """A frame localized at PnP position `z`: start the filter there (σ_p0; with `agreed`, from the two
+        agreeing positions, see `start_filter`) or commit the gated `posterior`, pair `z` with the odometry (when the
+        frame has odometry), extend the PnP track, end any rejected run, and shrink the search radius."""
         if self.kf is None:
-            self.kf = KalmanFilter2D(z, sigma_p0_m)
+            self.kf = self.start_filter(t, z, sigma_r_m, sigma_p0_m, v_max_mps)
         else:
             self.kf.commit(*posterior)
         if with_odometry:
@@ -116,3 +126,18 @@ class TrackState:
         self.t_success = t
         self.heading_deg = heading_deg
         self.radius.record(True)
+
+    def start_filter(
+        self, t: float, z: np.ndarray, sigma_r_m: float, sigma_p0_m: float, v_max_mps: float
+    ) -> KalmanFilter2D:
+        """The filter a first accepted position `z` starts: at `z` with σ_p0, or with `agreed` (the pending position
+        it confirmed) at that position with its σ_r (at most σ_p0), predicted by a random walk of v_max·Δt to `t`
+        and updated with `z` at σ_r: what the two agreeing measurements say together."""
+        agreed, self.agreed = self.agreed, None
+        if agreed is None:
+            return KalmanFilter2D(z, sigma_p0_m)
+        t0, z0, sigma0 = agreed
+        kf = KalmanFilter2D(z0, min(sigma0, sigma_p0_m))
+        kf.predict(v_max_mps * max(t - t0, 0.0))
+        kf.commit(*kf.updated(z, sigma_r_m))
+        return kf
