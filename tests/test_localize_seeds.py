@@ -137,7 +137,7 @@ class Layout:
             "--width", WIDTH, "--height", HEIGHT, "--gps-sigma", gps["sigma"], "--gps-bias", gps["bias"],
             "--multipath" if gps["multipath"] else "--no-multipath", "--gps-hz", gps["hz"], "--out", seqs,
         )  # fmt: skip
-        run("build", "--region", city, "--imagery", "sim", "--catalog", cat, "--workers", 1, "--config", conf)
+        run("build", "--region", city, "--imagery", "sim", "--catalog", cat, "--workers", 2, "--config", conf)
         folders = sorted(p.parent for p in seqs.glob("*/frames.csv"))
         assert len(folders) == SEQUENCES, folders
         capsys.readouterr()

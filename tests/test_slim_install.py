@@ -42,8 +42,9 @@ def slim(tmp_path_factory) -> Path:
     venv = tmp_path_factory.mktemp("slim") / "venv"
     _run(sys.executable, "-m", "venv", venv)
     pip = venv / "bin" / "pip"
-    _run(pip, "install", "-q", "torch==2.13.0")
-    _run(pip, "install", "-q", "-e", ROOT)
+    # --no-compile: byte-compiling torch's and the dependencies' modules at install is half the install's time
+    _run(pip, "install", "-q", "--no-compile", "torch==2.13.0")
+    _run(pip, "install", "-q", "--no-compile", "-e", ROOT)
     installed = {line.split("==")[0].lower() for line in _run(pip, "freeze").stdout.splitlines()}
     assert not installed & set(PIPELINE_ONLY)
     return venv
@@ -64,7 +65,7 @@ def data(tmp_path_factory) -> dict[str, Path]:
     # a small part of central Helsinki (about 330 m across): a whole-city build takes many minutes on 2 shared cores
     box = "24.940,60.168,24.946,60.171"
     _run(spotter, "sim", "city", "--layout", "helsinki", "--bbox", box, "--seed", 0, "--out", city)
-    _run(spotter, "build", "--region", city, "--imagery", "sim", "--catalog", cat, "--workers", 1)
+    _run(spotter, "build", "--region", city, "--imagery", "sim", "--catalog", cat, "--workers", 2)
     args = ("--count", 1, "--seconds", 6, "--gps-sigma", 5, "--seed", 1, "--out", seqs)
     _run(spotter, "sim", "sequences", "--city", city, *args)
     seq = sorted(p.parent for p in seqs.glob("*/frames.csv"))[0]
