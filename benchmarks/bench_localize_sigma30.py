@@ -43,9 +43,14 @@ from spotter.localize.tilestore import TileStore  # noqa: E402
 
 SIGMA = 30.0
 KINDS = {"gps0": "gps", "gps30": "gps", "free30": "free"}
-# before: the acquisition and the GPS prior as at 6f9fbc5 (README's settings table: the three rows of issue 15's σ 30)
+# before: the acquisition and the GPS prior as at 6f9fbc5 (README's settings table: the four rows of issue 15's σ 30)
 VARIANTS = {
-    "before": {"confirm_sigma_k": 0.0, "confirm_fused_start": False, "gps_prior_smoothing": False},
+    "before": {
+        "confirm_sigma_k": 0.0,
+        "confirm_fused_start": False,
+        "confirm_keep_stronger": False,
+        "gps_prior_smoothing": False,
+    },
     "default": {},
 }
 CLASSES = ("no_filter", "filter_off", "filter_ok")

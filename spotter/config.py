@@ -101,6 +101,11 @@ class LiftConfig:
     register_min_axis_runs: float = 0.5
     register_prior_sigma_m: float = 1.5  # per-axis σ of OSM's local offset (published: 1-4 m)
     register_noise_sigma_m: float = 1.5  # σ of a capture run's offset across its road (street-view pose error)
+    # the map's offset varies across a tile (OSM traced piecewise): a smooth field of this per-axis σ about the tile's
+    # offset, with this correlation length, regressed from the same panos; each building is shifted by the field at
+    # its centroid (0: one shift per tile)
+    register_local_sigma_m: float = 1.0
+    register_local_corr_m: float = 60.0
     # mask 'langsam': GroundingDINO finds the prompt's boxes, SAM segments them (transformers model folders,
     # written by save_pretrained; the `models` extra)
     langsam_detector: str = ""
@@ -234,6 +239,10 @@ class LocalizerConfig:
     # paper's σ_p0 = 20 m; the paper has no confirmation): at σ_p0 the next PnP position 39 m off passed the
     # σ-bounded gate and pulled the filter onto a look-alike facade (the same test's Eixample seq_003 at σ 30)
     confirm_fused_start: bool = True
+    # a PnP position that agrees with no pending one replaces it only when its σ_r is no larger (or the pending one
+    # is older than confirm_window_s); False: always (the last one waits). A 102-inlier position 0.4 m off was
+    # replaced by a 39-inlier one on a look-alike 70 m away, which the next frame confirmed (GPS-free, old town)
+    confirm_keep_stronger: bool = True
     # GPS-free without a track (a start a user has, or a lost track): the search radius is 38·λ + k·σ of the
     # acquisition prior, and a first PnP position farther than that from the prior is rejected
     start_sigma_k: float = 3.0

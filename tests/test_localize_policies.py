@@ -109,7 +109,12 @@ def test_acquisition_needs_two_agreeing_pnp_positions(mode):
     assert policy.confirmed(state, 10.2, np.array([15.4, 0.0]), 4.0)  # 15.4 <= 0.5 + 5 + 10
     assert state.agreed[0] == 10.0 and state.agreed[2] == 3.0  # the filter starts from both
     assert not policy.confirmed(state, 11.0, np.array([0.0, 0.0]), 3.0)
-    assert not policy.confirmed(state, 11.2, np.array([15.6, 0.0]), 4.0)
+    assert not policy.confirmed(state, 11.2, np.array([15.6, 0.0]), 4.0)  # 15.6 > 15.5: and weaker, so it waits
+    assert state.pending[0] == 11.0  # the stronger pending one stays (confirm_keep_stronger)
+    assert policy.confirmed(state, 11.4, np.array([0.5, 0.0]), 3.0)
+    assert not policy.confirmed(state, 12.0, np.array([0.0, 0.0]), 3.0)
+    assert not policy.confirmed(state, 15.1, np.array([60.0, 0.0]), 4.0)  # the pending one expired: replaced
+    assert state.pending[0] == 15.1
     paper = policy_for(mode, dataclasses.replace(CFG, confirm_window_s=0.0))
     fresh = TrackState.initial(CFG)
     assert paper.confirmed(fresh, 0.0, np.array([0.0, 0.0])) and fresh.pending is None  # the first one starts it

@@ -118,9 +118,10 @@ class ModePolicy(ABC):
     def confirmed(self, state: TrackState, t: float, z: np.ndarray, sigma_r_m: float = 0.0) -> bool:
         """Acquisition: whether z (σ_r `sigma_r_m`) agrees with the pending PnP position (within v_max·Δt +
         `confirm_radius_m` + `confirm_sigma_k`·√(σ_r1² + σ_r2²), at most `confirm_window_s` later); if not, z
-        becomes the pending one. On agreement the pending position is kept as `agreed` for the filter's start
-        (with `confirm_fused_start`). Always confirmed with `confirm_window_s` 0: the paper starts the filter on
-        the first accepted localization."""
+        becomes the pending one (with `confirm_keep_stronger` only when its σ_r is no larger than the pending one's or
+        that one is older than `confirm_window_s`). On agreement the pending position is kept as `agreed` for the
+        filter's start (with `confirm_fused_start`). Always confirmed with `confirm_window_s` 0: the paper starts the
+        filter on the first accepted localization."""
         cfg = self.cfg
         if cfg.confirm_window_s <= 0:
             return True
@@ -133,7 +134,13 @@ class ModePolicy(ABC):
                 state.agreed = state.pending if cfg.confirm_fused_start else None
                 state.pending = None
                 return True
-        state.pending = (t, z.copy(), float(sigma_r_m))
+        if (
+            state.pending is None
+            or not cfg.confirm_keep_stronger
+            or t - state.pending[0] > cfg.confirm_window_s
+            or sigma_r_m <= state.pending[2]
+        ):
+            state.pending = (t, z.copy(), float(sigma_r_m))
         return False
 
 
