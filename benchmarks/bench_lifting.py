@@ -2,13 +2,16 @@
 
 Builds the busiest tiles of a simulated city with the `sim` provider (which reports each pano with the world's
 pose error and renders the truth) against the map as mapped (the world's OSM error), once per lifter, and scores
-every stored landmark against the true walls (`spotter.eval.landmarks`). `--register off,on` builds each lifter
-without and with the map-to-imagery registration (`lift.register_map`), which sees only the tile's crops and the
-mapped roads; `--viewpoints 0` takes the whole tile (the registration's evidence is the tile's panos). Crops are
+every stored landmark against the true walls (`spotter.eval.landmarks`). `--register off,tile,on` builds each lifter
+without the map-to-imagery registration (`lift.register_map`), with one shift per tile (`lift.register_local_sigma_m`
+0) and as configured (by default a local field), which sees only the tile's crops and the mapped roads;
+`--canyon-spacing 0` samples every street every 30 m (as docs/bench/lifting-register.json's tiles); `--viewpoints 0`
+takes the whole tile (the registration's evidence is the tile's panos). Crops are
 rendered once per world and reused by every build. Each build records its errors' 2 cm histogram; `--pool A.json,B.json`
 adds up those of several runs (layouts) into pooled medians and p90s. Writes the raw numbers as JSON.
 Usage: python benchmarks/bench_lifting.py [--layout eixample] [--worlds none,typical,poor]
        [--lifters raycast,multiview] [--register off] [--viewpoints 96] [--tile-rank 0] [--config FILE]
+       [--canyon-spacing M]
        [--out docs/bench/lifting.json]
        python benchmarks/bench_lifting.py --pool A.json,B.json,... --out POOLED.json
 """
@@ -55,7 +58,7 @@ def run_world(
     layout: str,
     world: str,
     lifters: list[str],
-    registers: list[bool],
+    registers: list[str],
     viewpoints: int,
     cfg: SpotterConfig,
     tile_rank: int = 0,
@@ -72,8 +75,9 @@ def run_world(
     out = {}
     for lifter in lifters:
         for register in registers:
-            name = f"{lifter}+register" if register else lifter
-            run = cfg.override({"lift": {"depth": lifter, "register_map": register}})
+            name = {"off": lifter, "tile": f"{lifter}+register-tile", "on": f"{lifter}+register"}[register]
+            lift = {"depth": lifter, "register_map": register != "off"}
+            run = cfg.override({"lift": lift | ({"register_local_sigma_m": 0.0} if register == "tile" else {})})
             tic = time.perf_counter()
             result = build_tile(tile_id, vps, provider, city.mapped, run, codebook, graph, {"imagery": "sim"})
             errors = tile_landmark_errors(result.tile, truth)
@@ -91,10 +95,10 @@ def run_world(
     return {"tile": tile_id, "viewpoints": len(vps), "lifters": out}
 
 
-def _on_off(value: str) -> bool:
-    if value not in ("off", "on"):
-        raise SystemExit(f"--register takes off and/or on, got '{value}'")
-    return value == "on"
+def _register(value: str) -> str:
+    if value not in ("off", "tile", "on"):
+        raise SystemExit(f"--register takes off, tile and/or on, got '{value}'")
+    return value
 
 
 def pool(paths: list[Path]) -> dict:
@@ -128,10 +132,11 @@ def main() -> None:
     ap.add_argument("--layout", default="eixample")
     ap.add_argument("--worlds", default="none,typical,poor")
     ap.add_argument("--lifters", default="raycast,multiview")
-    ap.add_argument("--register", default="off", help="off, on or off,on: lift.register_map for each lifter")
+    ap.add_argument("--register", default="off", help="off, tile, on (comma-separated): registration for each lifter")
     ap.add_argument("--viewpoints", type=int, default=96, help="the first N of the tile (0: all of it)")
     ap.add_argument("--tile-rank", type=int, default=0, help="which tile: 0 the busiest, 1 the next, ...")
     ap.add_argument("--config", type=Path, default=None, help="a SpotterConfig YAML file (defaults otherwise)")
+    ap.add_argument("--canyon-spacing", type=float, default=None, help="sampling.canyon_spacing_m (0: uniform)")
     ap.add_argument("--pool", default="", help="comma-separated reports of this script to pool (runs nothing)")
     ap.add_argument("--out", type=Path, default=Path("docs/bench/lifting.json"))
     args = ap.parse_args()
@@ -140,14 +145,16 @@ def main() -> None:
         write_raw_report(args.out, f"python benchmarks/bench_lifting.py --pool {args.pool}", {"pooled": pool(paths)})
         return
     cfg = SpotterConfig.load(args.config)
-    registers = [_on_off(v) for v in args.register.split(",")]
+    if args.canyon_spacing is not None:
+        cfg = cfg.override({"sampling": {"canyon_spacing_m": args.canyon_spacing}})
+    registers = [_register(v) for v in args.register.split(",")]
     lifters = args.lifters.split(",")
     worlds = {
         w: run_world(args.layout, w, lifters, registers, args.viewpoints, cfg, args.tile_rank)
         for w in args.worlds.split(",")
     }
     command = "python benchmarks/bench_lifting.py " + " ".join(
-        f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if k not in ("out", "pool")
+        f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if k not in ("out", "pool") and v is not None
     )
     write_raw_report(args.out, command, {"layout": args.layout, "worlds": worlds})
 

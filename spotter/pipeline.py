@@ -28,7 +28,7 @@ from spotter.vision.globaldesc import VladCodebook, get_global
 from spotter.vision.globaldesc.base import GlobalDescriptor
 from spotter.vision.lift import Lifted, LiftView, WallIndex, get_lifter
 from spotter.vision.lift.neighbours import select_neighbours
-from spotter.vision.lift.registration import register_crops, registration_params
+from spotter.vision.lift.registration import MapOffset, register_crops, registration_params
 from spotter.vision.masks import FacadeMasker, get_masker
 from spotter.vision.matching import PairMatchCache
 from spotter.weights import weights_identity
@@ -177,7 +177,7 @@ def build_tile(
     registration = None
     if map is not None and walls is not None and lc.register_map:  # mask, lifter and filters see one map
         registration = register_crops(crops, map, registration_params(lc))
-        walls = walls.shifted(registration.shift)
+        walls = walls.shifted(building_shifts(registration, map)[walls.walls.building])
         t = clock.add("lift", t)
     masker: FacadeMasker = get_masker(lc.mask, walls, lc.max_depth_m, **options)
     lifter = get_lifter(lc.depth, run, walls, matcher, **(lift_options or {}))
@@ -253,6 +253,15 @@ def build_tile(
         **({"map_registration": registration.to_dict()} if registration is not None else {}),
     }
     return TileBuildResult(tile, failures, counts, clock.seconds, clock.cpu)
+
+
+def building_shifts(registration: MapOffset, map_data: MapData) -> np.ndarray:
+    """Each mapped building's registration shift [B,2] (east, north), read at its footprint's centroid: a building
+    moves rigidly, by the tile's offset or by the local field there."""
+    if not map_data.buildings:
+        return np.zeros((0, 2))
+    centroids = np.array([b.footprint.centroid.coords[0][:2] for b in map_data.buildings])
+    return registration.shift_at(centroids)
 
 
 def focal_attrs(views: Sequence[LiftView]) -> dict[str, float]:

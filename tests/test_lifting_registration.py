@@ -158,8 +158,9 @@ class GridProvider:
         return Crop(vp, self.image, cam, pano_id=f"p-{vp.sample_id}", capture_date=f"2020-{vp.sample_id[1:3]}")
 
 
-def grid_build(register: bool):
-    """Build one tile from the grid's panos (reported = true positions) against the shifted map."""
+def grid_build(register: bool, local: bool = False):
+    """Build one tile from the grid's panos (reported = true positions) against the shifted map, with one shift per
+    tile or (`local`) the configured local field; returns the build, the mapped walls and the tile's crops."""
     truth, mapped = grid_map(), grid_map(MAP_SHIFT)
     xy, dates = panos_on(truth)
     positions, vps = {}, []
@@ -172,6 +173,7 @@ def grid_build(register: bool):
     cfg = SpotterConfig().override(
         {"features": {"backend": "sift"}, "lift": {"register_map": register, "max_neighbours": 0, "tau_dist_m": 0.2}}
     )
+    cfg = cfg.override({"lift": {"register_local_sigma_m": LiftConfig().register_local_sigma_m if local else 0.0}})
     cfg = cfg.override({"global_desc": {"clusters": 4, "pca_dim": 0}})
     provider = GridProvider(positions)
     sift = get_extractor("sift")
@@ -179,11 +181,11 @@ def grid_build(register: bool):
     graph = TileGraph(np.array(["a"]), np.array([[100.0, 100.0]]), np.zeros((0, 2), np.int32), np.zeros(0, np.float32))
     tid = tile_id(32631, 100.0, 100.0, 250.0)
     res = build_tile(tid, vps, provider, mapped, cfg, codebook, graph, {"imagery": "grid"}, extractor=sift)
-    return res, WallIndex.from_map(mapped)
+    return res, WallIndex.from_map(mapped), [provider.fetch(vp) for vp in vps]
 
 
 def test_tile_lifts_onto_the_registered_walls_and_records_the_offset():
-    res, mapped_walls = grid_build(register=True)
+    res, mapped_walls, _ = grid_build(register=True)
     reg = res.tile.attrs["map_registration"]
     assert reg["applied"] and reg["runs"] == 12 and reg["panos"] == 36
     np.testing.assert_allclose(reg["shift_m"], -MAP_SHIFT * 6.0 / 7.0, atol=5e-3)
@@ -197,7 +199,7 @@ def test_tile_lifts_onto_the_registered_walls_and_records_the_offset():
 
 
 def test_tile_without_registration_lifts_onto_the_mapped_walls():
-    res, mapped_walls = grid_build(register=False)
+    res, mapped_walls, _ = grid_build(register=False)
     assert "map_registration" not in res.tile.attrs
     xyz = res.tile.kp_xyz.astype(np.float64) + np.array([*res.tile.origin, 0.0])
     assert len(xyz) > 200 and np.max(mapped_walls.distance_to(xyz[:, :2])) < 0.01

@@ -2,8 +2,8 @@
 
 One whole tile per layout (Eixample's busiest, the old town's and Helsinki's 132-viewpoint tiles, as
 `benchmarks/bench_lifting.py` measures them) is built from the map as mapped and the crops' reported poses (what a
-user has), the map registered onto those poses (`lift.register_map`, the default), and every stored landmark is
-scored against the true walls. The target is at most 0.5 m median and 1.5 m p90, pooled over the layouts.
+user has), the map registered onto those poses (`lift.register_map` with its local field, the default), and every
+stored landmark is scored against the true walls. The target is at most 0.5 m median and 1.5 m p90, pooled over the layouts.
 """
 
 from __future__ import annotations
@@ -27,9 +27,10 @@ TILES = (("eixample", 0), ("oldtown", 2), ("helsinki", 3))  # layout, rank by vi
     strict=True,
     reason=(
         "issue 13: raycast lands on the mapped walls, so its error is each building's map offset; registering the "
-        "map onto the tile's pano positions removes the local mean offset (pooled 1.01 / 2.21 m -> 0.71 / 1.51 m; "
-        "Eixample 0.76 / 1.50, old town 0.66 / 1.53, Helsinki 0.76 / 1.51 m: docs/bench/lifting-register.json), "
-        "what is left is per building, and triangulation needs overlapping crops that 30 m sampling does not give"
+        "map onto the tile's pano positions with a local field (lift.register_local_sigma_m) takes the pooled error "
+        "0.71 / 1.51 m (one shift per tile) -> 0.61 / 1.49 m (Eixample 0.65 / 1.69, old town 0.50 / 1.35, Helsinki "
+        "0.78 / 1.37 m: docs/bench/lifting-register-local.json): the p90 is met, the median is not; the panos' "
+        "offsets mix the map's offset with their runs' pose error, and triangulated facades need re-posed crops"
     ),
 )
 def test_default_lifter_meets_the_typical_target():

@@ -49,9 +49,11 @@ class WallIndex:
         return cls(map_data.walls())
 
     def shifted(self, shift: np.ndarray) -> WallIndex:
-        """The same walls translated by a ground shift (east, north): the map registered onto the imagery."""
-        d = np.asarray(shift, dtype=np.float64).reshape(2)
+        """The same walls translated by a ground shift (east, north), one for all [2] or one per wall [W,2]: the map
+        registered onto the imagery."""
         w = self.walls
+        d = np.asarray(shift, dtype=np.float64)
+        d = d.reshape(2) if d.size == 2 and d.ndim == 1 else d.reshape(len(w), 2)
         return WallIndex(Walls(w.p0 + d, w.p1 + d, w.height, w.building))
 
     def near(self, xy: np.ndarray, radius: float) -> np.ndarray:

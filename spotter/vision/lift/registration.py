@@ -5,7 +5,10 @@ the truth (a regional offset plus a smooth shift field; `spotter.sim.maperror` m
 panos are captured on the roads with pose errors that are zero-mean and independent between capture runs. The
 signed distance of each pano from its mapped road centreline, across the road, is then one observation of that
 offset along the road's normal; a robust least-squares fit over capture runs in several directions gives the
-2-D shift that moves the map onto the imagery, or no shift where the evidence is too thin.
+2-D shift that moves the map onto the imagery, or no shift where the evidence is too thin. With a local field
+(`local_sigma_m` > 0) the shift varies across the tile: a Gaussian-process regression of the panos' offsets (the
+tile's offset plus a smooth field, under the run-correlated pose error and each pano's scatter across its lane)
+gives each building the shift at its centroid.
 Uses only what a user has: the mapped roads and the poses the imagery reports.
 """
 
@@ -43,13 +46,45 @@ class RegistrationParams:
     max_snap_m: float = 8.0  # a pano farther than this from every mapped road is not on a mapped road
     end_margin_m: float = 8.0  # panos this close to their road's ends (intersections) are ambiguous: skipped
     max_shift_m: float = 6.0  # a larger estimate is implausible for OSM (1-4 m published): no correction
+    local_sigma_m: float = 0.0  # per-axis σ of the smooth field about the tile's offset (0: one shift per tile)
+    local_corr_m: float = 60.0  # that field's correlation length
+    run_corr_m: float = 100.0  # correlation length of a run's pose error along the run (GNSS/INS drift)
+    lane_sigma_m: float = 0.9  # σ of one pano's place across its carriageway (independent between panos)
+
+
+@dataclass(frozen=True)
+class LocalField:
+    """The map's shift as a smooth function of position: the Gaussian-process posterior mean from the panos' offsets.
+
+    The shift c(x) has per axis the covariance prior_σ² + local_σ² exp(-d² / (2 L²)) (the tile's offset plus the
+    smooth field); a pano's offset across its road is n·c(x) plus its run's pose error (σ noise_sigma_m,
+    correlation exp(-d / run_corr_m) within a run, none between runs) plus its lane scatter. The posterior mean is
+    c(x) = Σ_p k(x, x_p) n_p α_p with α the solve of the panos' covariance against their offsets."""
+
+    points: np.ndarray  # [P,2] pano positions (evidence)
+    normals: np.ndarray  # [P,2] unit road normals there
+    alpha: np.ndarray  # [P] posterior weights
+    prior_sigma_m: float
+    local_sigma_m: float
+    corr_m: float
+    max_shift_m: float
+
+    def at(self, xy: np.ndarray) -> np.ndarray:
+        """The shift (east, north) at each point [N,2] (norm capped at max_shift_m)."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        d2 = ((xy[:, None, :] - self.points[None, :, :]) ** 2).sum(-1)
+        k = self.prior_sigma_m**2 + self.local_sigma_m**2 * np.exp(-d2 / (2.0 * self.corr_m**2))
+        shift = (k * self.alpha[None, :]) @ self.normals
+        norm = np.linalg.norm(shift, axis=1, keepdims=True)
+        return shift * np.minimum(1.0, self.max_shift_m / np.maximum(norm, 1e-12))
 
 
 @dataclass
 class MapOffset:
     """The shift (east, north, metres) to add to the mapped geometry, and the evidence behind it.
 
-    `applied` is False (and `shift` zero) when the evidence fell below the minimum; `reason` says which rule."""
+    `applied` is False (and `shift` zero) when the evidence fell below the minimum; `reason` says which rule.
+    `shift` is the tile's one offset; `local`, where estimated, the shift that varies across the tile."""
 
     shift: np.ndarray
     applied: bool
@@ -57,10 +92,18 @@ class MapOffset:
     panos: int
     weakest_axis_runs: float
     reason: str = ""
+    local: LocalField | None = None
+
+    def shift_at(self, xy: np.ndarray) -> np.ndarray:
+        """The shift to add at each ground point [N,2]: the local field's, else the tile's offset everywhere."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        if self.local is None:
+            return np.broadcast_to(self.shift, xy.shape).copy()
+        return self.local.at(xy)
 
     def to_dict(self) -> dict:
         """JSON-ready summary."""
-        return {
+        out = {
             "shift_m": [float(v) for v in self.shift],
             "applied": self.applied,
             "runs": self.runs,
@@ -68,6 +111,13 @@ class MapOffset:
             "weakest_axis_runs": float(self.weakest_axis_runs),
             "reason": self.reason,
         }
+        if self.local is not None:
+            out["local"] = {
+                "sigma_m": self.local.local_sigma_m,
+                "corr_m": self.local.corr_m,
+                "panos": len(self.local.points),
+            }
+        return out
 
 
 def _none(runs: int, panos: int, weakest: float, reason: str) -> MapOffset:
@@ -154,7 +204,40 @@ def estimate_offset(xy: np.ndarray, dates: Sequence[str], roads: RoadIndex, para
     shift = np.asarray(fit.x, dtype=np.float64)
     if float(np.linalg.norm(shift)) > params.max_shift_m:
         return _none(len(n), panos, weakest, f"estimate {np.linalg.norm(shift):.1f} m exceeds {params.max_shift_m} m")
-    return MapOffset(shift, True, len(n), panos, weakest)
+    local = None
+    if params.local_sigma_m > 0:
+        used = np.flatnonzero(road >= 0)
+        runs = [f"{int(road[i])}|{dates[i]}" for i in used]  # capture run: road x date, as the tile fit's
+        local = estimate_field(xy[used], normal[used], offset[used], runs, shift, params)
+    return MapOffset(shift, True, len(n), panos, weakest, local=local)
+
+
+def estimate_field(
+    xy: np.ndarray,
+    normal: np.ndarray,
+    offset: np.ndarray,
+    run: Sequence[str],
+    shift: np.ndarray,
+    params: RegistrationParams,
+) -> LocalField:
+    """The local field (`LocalField`) from each pano's position xy [P,2], road normal [P,2], signed offset [P] and
+    capture run id; a pano far off the tile's robust `shift` (a mis-snapped one) counts less: its lane variance grows
+    as the Cauchy loss of the tile fit downweights it (weight 1 / (1 + (r / 2σ)²), σ the run and lane noise)."""
+    # written out rather than through a GP library: the observations are projections n·c(x) of a 2-D field, with
+    # a noise correlated within runs, which sklearn's GaussianProcessRegressor (scalar targets, i.i.d. noise) lacks
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    n = np.asarray(normal, dtype=np.float64).reshape(-1, 2)
+    ids = np.asarray(run)
+    d = np.sqrt(((xy[:, None, :] - xy[None, :, :]) ** 2).sum(-1))
+    same_run = ids[:, None] == ids[None, :]
+    field = params.prior_sigma_m**2 + params.local_sigma_m**2 * np.exp(-(d**2) / (2.0 * params.local_corr_m**2))
+    pose = params.noise_sigma_m**2 * np.exp(-d / params.run_corr_m) * same_run
+    cov = (n @ n.T) * (field + pose)
+    noise2 = params.noise_sigma_m**2 + params.lane_sigma_m**2
+    weight = 1.0 / (1.0 + ((offset - n @ shift) / (_LOSS_SCALE * np.sqrt(noise2))) ** 2)
+    lane = params.lane_sigma_m**2 + noise2 * (1.0 / weight - 1.0)
+    alpha = np.linalg.solve(cov + np.diag(lane), offset)
+    return LocalField(xy, n, alpha, params.prior_sigma_m, params.local_sigma_m, params.local_corr_m, params.max_shift_m)
 
 
 def registration_params(lc: LiftConfig) -> RegistrationParams:
@@ -164,6 +247,8 @@ def registration_params(lc: LiftConfig) -> RegistrationParams:
         min_axis_runs=lc.register_min_axis_runs,
         prior_sigma_m=lc.register_prior_sigma_m,
         noise_sigma_m=lc.register_noise_sigma_m,
+        local_sigma_m=lc.register_local_sigma_m,
+        local_corr_m=lc.register_local_corr_m,
     )
 
 
