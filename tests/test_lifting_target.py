@@ -28,7 +28,7 @@ TILES = (("eixample", 0), ("oldtown", 2), ("helsinki", 3))  # layout, rank by vi
     reason=(
         "issue 13: raycast lands on the mapped walls, so its error is each building's map offset; registering the "
         "map onto the tile's pano positions with a local field (lift.register_local_sigma_m) takes the pooled error "
-        "0.71 / 1.51 m (one shift per tile) -> 0.61 / 1.49 m (Eixample 0.65 / 1.69, old town 0.50 / 1.35, Helsinki "
+        "0.71 / 1.51 m (one shift per tile) -> 0.62 / 1.49 m (Eixample 0.65 / 1.69, old town 0.50 / 1.35, Helsinki "
         "0.78 / 1.37 m: docs/bench/lifting-register-local.json): the p90 is met, the median is not; the panos' "
         "offsets mix the map's offset with their runs' pose error, and triangulated facades need re-posed crops"
     ),
