@@ -16,6 +16,8 @@ the GPS prior), `filter_off` (the filter more than 10 m off) and `filter_ok`, ea
 per set and variant the σ-30 / σ-0 ratio of the pooled mean APE over both layouts (issue 15: <= 1.3).
 Run: .venv/bin/python benchmarks/bench_localize_sigma30.py --work /tmp/sigma30 [--layouts eixample oldtown]
      [--sets 7:4,11:4] [--variants NAME=JSON ...] [--out docs/bench/localize-sigma30.json]
+(docs/bench/localize-sigma30-seed13.json: --sets 13:4 --variants 'k3={"start_sigma_k": 3}' 'default={}', 4 more
+sequences per layout.)
 """
 
 from __future__ import annotations
@@ -43,13 +45,14 @@ from spotter.localize.tilestore import TileStore  # noqa: E402
 
 SIGMA = 30.0
 KINDS = {"gps0": "gps", "gps30": "gps", "free30": "free"}
-# before: the acquisition and the GPS prior as at 6f9fbc5 (README's settings table: the four rows of issue 15's σ 30)
+# before: the acquisition and the GPS prior as at 6f9fbc5 (README's settings table: the five rows of issue 15's σ 30)
 VARIANTS = {
     "before": {
         "confirm_sigma_k": 0.0,
         "confirm_fused_start": False,
         "confirm_keep_stronger": False,
         "gps_prior_smoothing": False,
+        "start_sigma_k": 3.0,
     },
     "default": {},
 }

@@ -244,8 +244,11 @@ class LocalizerConfig:
     # replaced by a 39-inlier one on a look-alike 70 m away, which the next frame confirmed (GPS-free, old town)
     confirm_keep_stronger: bool = True
     # GPS-free without a track (a start a user has, or a lost track): the search radius is 38·λ + k·σ of the
-    # acquisition prior, and a first PnP position farther than that from the prior is rejected
-    start_sigma_k: float = 3.0
+    # acquisition prior, and a first PnP position farther than k·σ + v_max·Δt + m_PnP from the prior is rejected.
+    # 1.5, not 3: a σ-30 start at k 3 searched 170 m around it, where look-alikes outranked the true place in retrieval
+    # and confirmed each other; GPS-free mean APE from the σ-30 first fix over 3 sets of 4 sequences per layout
+    # (docs/bench/localize-sigma30.json, docs/bench/localize-sigma30-seed13.json) dropped in all six
+    start_sigma_k: float = 1.5
     # ... and the acquisition radius grows by v_max·|t − t0| while no track is held (False: 38·λ + k·σ only; the
     # acquisition gate keeps v_max·Δt_succ + m_PnP, the paper's GPS-free gate)
     acquire_window_growth: bool = True

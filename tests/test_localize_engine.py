@@ -301,7 +301,7 @@ def test_free_mode_start_window_gates_then_widens(world, tile):
     replay = Replay()
     frames, truth = walk(world, replay, 20)
     start = AcquisitionPrior(truth[0][0] + 35.0, truth[0][1], 2.0)
-    loc = make_localizer(tile, replay, "free", start=start)
+    loc = make_localizer(tile, replay, "free", cfg=LocalizerConfig(start_sigma_k=3.0), start=start)
     out = [loc.process(FrameInput(str(k), t, img, None)) for k, t, img in frames]
     first = next(k for k, r in enumerate(out) if r.status != "rejected_by_gate")
     assert 8 <= first <= 10 and out[first].status == "unconfirmed"

@@ -256,12 +256,15 @@ def test_free_windows_by_hand():
     policy, state = FreePolicy(CFG), TrackState.initial(CFG, AcquisitionPrior(100.0, 200.0, 10.0, 0.0))
     prior, _, _ = seen(policy, state, frame(2.0))
     assert prior.fix is None and prior.motion == GpsMotion(None, None)
-    # acquiring, 2 s after the start held: growth 5 m; radius 38 + 3·10 + 5, gate 3·10 + 5 + 22
+    # acquiring, 2 s after the start held: growth 5 m; radius 38 + 1.5·10 + 5, gate 1.5·10 + 5 + 22
     w = policy.window(state, prior, 2.0)
-    assert w.centre.tolist() == [100.0, 200.0] and w.radius_m == pytest.approx(73.0) and w.gate_m == pytest.approx(57.0)
+    assert w.centre.tolist() == [100.0, 200.0] and w.radius_m == pytest.approx(58.0) and w.gate_m == pytest.approx(42.0)
     assert not w.along_streets
     frozen = FreePolicy(dataclasses.replace(CFG, acquire_window_growth=False)).window(state, prior, 2.0)
-    assert frozen.radius_m == pytest.approx(68.0) and frozen.gate_m == pytest.approx(57.0)
+    assert frozen.radius_m == pytest.approx(53.0) and frozen.gate_m == pytest.approx(42.0)
+    k3 = dataclasses.replace(CFG, start_sigma_k=3.0)
+    wide = FreePolicy(k3).window(TrackState.initial(k3, AcquisitionPrior(100.0, 200.0, 10.0, 0.0)), prior, 2.0)
+    assert wide.radius_m == pytest.approx(73.0) and wide.gate_m == pytest.approx(57.0)  # 38 + 3·10 + 5, 3·10 + 5 + 22
     state.kf = KalmanFilter2D(np.array([5.0, 5.0]), 2.0)
     state.radius.record(False)  # λ 1.3
     w = policy.window(state, prior, 2.0)  # tracking: 38·λ around the filter, along the streets
@@ -330,8 +333,8 @@ def test_free_track_is_lost_after_four_agreeing_rejections():
     z = np.array([60.0, 0.0])
     lost = [policy.rejected(state, t, z) for t in (1.0, 1.2, 1.4, 1.6)]
     assert lost == [False, False, False, True] and not state.tracking and state.rejected == []
-    # σ = σ_KF + v_max·Δt_succ + |seen − x̂| / k = 2 + 2.5·1.6 + 60/3
-    assert state.acquire == AcquisitionPrior(0.0, 0.0, pytest.approx(26.0), 1.6)
+    # σ = σ_KF + v_max·Δt_succ + |seen − x̂| / k = 2 + 2.5·1.6 + 60/1.5
+    assert state.acquire == AcquisitionPrior(0.0, 0.0, pytest.approx(46.0), 1.6)
     assert not policy.rejected(state, 1.8, z) and state.rejected == []  # acquiring: no run is counted
 
 
@@ -359,8 +362,8 @@ def test_free_lost_track_widens_with_time_since_the_loss():
     sigma = 2.0 + 2.5 * 10.0
     for t, growth in ((10.0, 0.0), (12.0, 5.0)):
         w = policy.window(state, prior_of(None), t)
-        assert w.radius_m == pytest.approx(38.0 + 3 * sigma + growth)
-        assert w.gate_m == pytest.approx(3 * sigma + growth + 22.0)
+        assert w.radius_m == pytest.approx(38.0 + CFG.start_sigma_k * sigma + growth)
+        assert w.gate_m == pytest.approx(CFG.start_sigma_k * sigma + growth + 22.0)
     assert math.isclose(state.acquire.t, 10.0)
 
 

@@ -8,9 +8,9 @@ Every frame gets a record with a status; nothing here stops a run.
 
 GPS-free, the run starts from an acquisition prior (a start a user has: a position with its σ, see
 spotter.localize.start) or from nothing (kidnapped: global retrieval over the database). Until the filter holds
-a confirmed position the search is a disc of 38·λ + 3·σ + v_max·Δt around the prior and the first PnP position
-must lie within 3·σ + v_max·Δt + 22 m of it; a frame without a filtered position reports its prior (the start,
-or in GPS mode the fix) as the estimate.
+a confirmed position the search is a disc of 38·λ + k·σ + v_max·Δt around the prior and the first PnP position
+must lie within k·σ + v_max·Δt + 22 m of it (k = `start_sigma_k`); a frame without a filtered position reports its
+prior (the start, or in GPS mode the fix) as the estimate.
 A GPS-free track is declared lost after `lost_rejections` frames in a row whose PnP positions agree with each
 other but not with the filter, or after `lost_after_s` without a success; it is then re-acquired the same way,
 from the filter's last position with its σ (a window that widens as the time since the loss grows).

@@ -271,11 +271,11 @@ class FreePolicy(ModePolicy):
     """GPS-free Spotter: the prior is the filter, or while acquiring the acquisition prior (a start, or the place
     the track was lost), or nothing (kidnapped: global retrieval over the database).
 
-    Window: 38·λ around the filter along the street graph; acquiring, a disc of 38·λ + 3·σ + v_max·Δt around the
-    prior, whose first PnP position must lie within 3·σ + v_max·Δt + 22 m of it. Prediction: the aligned odometry
-    (σ_q `sigma_q_odo_m`), else a random walk of v_max·√(Δt_succ·Δt). Gate: τ = v_max·Δt_succ + 22 m from the
-    filter. Lost track: `lost_after_s` without a success, or `lost_rejections` rejected PnP positions in a row that
-    agree with each other; re-acquired from the filter's last position (`lose_track`).
+    Window: 38·λ around the filter along the street graph; acquiring, a disc of 38·λ + k·σ + v_max·Δt around the
+    prior (k = `start_sigma_k`), whose first PnP position must lie within k·σ + v_max·Δt + 22 m of it. Prediction:
+    the aligned odometry (σ_q `sigma_q_odo_m`), else a random walk of v_max·√(Δt_succ·Δt). Gate: τ = v_max·Δt_succ
+    + 22 m from the filter. Lost track: `lost_after_s` without a success, or `lost_rejections` rejected PnP positions
+    in a row that agree with each other; re-acquired from the filter's last position (`lose_track`).
     """
 
     name = "free"
