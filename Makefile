@@ -23,13 +23,15 @@ demo: $(STAMP)
 	$(BIN)/spotter demo --workdir demo-out
 
 # The default (and CI's) run: the whole suite, slow tests included (real multi-process Prefect/Dask builds,
-# fault injection, the 10 000-frame load test, end-to-end accuracy, the bench smoke suite): about 30 minutes
-# on 2 cores (a clean clone at 6f9fbc5 on an AMD EPYC, 2026-12-22: 1862 s). `make test-fast` skips the tests marked slow.
+# fault injection, the 10 000-frame load test, end-to-end accuracy, the bench smoke suite), in two pytest-xdist
+# workers, each test module on one worker (--dist loadfile: a module's fixtures, such as a built database, are
+# built once). One worker left a core idle while tests waited on servers, subprocesses and single-threaded work:
+# serially a clean clone at 7acb4b4 took 1826 s on a 2-core AMD EPYC. `make test-fast` skips the tests marked slow.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "not slow"
 
 lint: $(STAMP)
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .
