@@ -54,6 +54,7 @@ VARIANTS = {
         "gps_prior_smoothing": False,
         "start_sigma_k": 3.0,
     },
+    "k3": {"start_sigma_k": 3.0},  # the default but the GPS-free acquisition window of 6f9fbc5
     "default": {},
 }
 CLASSES = ("no_filter", "filter_off", "filter_ok")
@@ -105,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", type=Path, required=True, help="folder for the cities, databases, sequences, memos")
     ap.add_argument("--layouts", nargs="+", default=["eixample", "oldtown"], choices=sorted(LAYOUTS))
     ap.add_argument("--sets", default="7:4,11:4", help="sequence sets as SEED:COUNT,...")
-    ap.add_argument("--variants", nargs="*", default=None, help="NAME=JSON localizer overrides (default: before/now)")
+    ap.add_argument("--variants", nargs="*", default=None, help="NAME=JSON localizer overrides (default: VARIANTS)")
     ap.add_argument("--out", type=Path, default=Path("docs/bench/localize-sigma30.json"))
     args = ap.parse_args(argv)
     sets = [(int(s), int(c)) for s, c in (item.split(":") for item in args.sets.split(","))]

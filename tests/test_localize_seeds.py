@@ -211,17 +211,20 @@ def layouts(tmp_path_factory):
 
 
 # measured values of the targets not met today, per (test, layout); a strict xfail fails the day its target is met
-# (measured 2026-12-22 at d0f56c6 on an AMD EPYC: each over its layout's 4 sequences, 240 frames; the module printed
-# each layout's summary, docs/bench/localize-seeds.txt)
+# (measured 2026-12-22 at 1eaeddc on an AMD EPYC under load: each over its layout's 4 sequences, 240 frames; the
+# module printed each layout's summary, docs/bench/localize-seeds.txt)
 NOT_MET: dict[tuple[str, str], str] = {
-    ("free_r10", "eixample"): "issue 15: GPS-free R@10 m 0.588 pooled over 240 frames from the σ-30 first fix "
-    "(target 0.90; per sequence 0.33 / 0.42 / 0.83 / 0.77; mean APE 11.47 m)",
-    ("free_r10", "oldtown"): "issue 15: GPS-free R@10 m 0.571 pooled over 240 frames from the σ-30 first fix "
-    "(target 0.90; per sequence 0.00 / 0.55 / 0.75 / 0.98; mean APE 22.42 m)",
+    ("free_r10", "eixample"): "issue 15: GPS-free R@10 m 0.738 pooled over 240 frames from the σ-30 first fix "
+    "(target 0.90; per sequence 0.87 / 0.53 / 0.82 / 0.73; mean APE 8.95 m)",
+    ("free_r10", "oldtown"): "issue 15: GPS-free R@10 m 0.679 pooled over 240 frames from the σ-30 first fix "
+    "(target 0.90; per sequence 0.00 / 0.98 / 0.75 / 0.98; mean APE 18.38 m)",
+    ("free_kept", "eixample"): "issue 15: the GPS-free track from the σ-30 first fix was lost on 1 of 4 sequences "
+    "(seq_003, R@10 m 0.73, mean APE 6.48 m: 28 frames without a PnP position, the filter coasting 3 s beyond 10 m; "
+    "lost with the localizer of 6f9fbc5 too on this database, built on 2 workers)",
     ("free_kept", "oldtown"): "issue 15: the GPS-free track from the σ-30 first fix was lost on 1 of 4 sequences "
-    "(seq_000 never within 10 m, mean APE 59.6 m)",
-    ("gps_r5", "eixample"): "issue 15: SpotterGPS R@5 m 0.625 at σ 0 pooled over 240 frames (target 0.85; mean APE "
-    "5.28 m against 6.43 m of the recorded GPS fixes)",
+    "(seq_000 never within 10 m, mean APE 59.9 m)",
+    ("gps_r5", "eixample"): "issue 15: SpotterGPS R@5 m 0.613 at σ 0 pooled over 240 frames (target 0.85; mean APE "
+    "4.74 m against 6.43 m of the recorded GPS fixes)",
 }
 
 
@@ -255,9 +258,10 @@ def test_the_gps_free_runs_start_from_the_first_fix_of_the_sigma30_variant(layou
 
 @pytest.mark.xfail(
     strict=True,
-    reason="issue 15: SpotterGPS mean APE 20.85 m at σ 30 against 4.46 m at σ 0 pooled over 960 frames of both layouts "
-    "(4.68x, target 1.3x; Eixample 27.79 vs 5.28 m, old town 13.90 vs 3.64 m; d0f56c6 on an AMD EPYC): on 3 of the 8 "
-    "sequences (all Eixample) the σ-30 run holds R@10 m 0.00-0.30",
+    reason="issue 15: SpotterGPS mean APE 12.52 m at σ 30 against 3.95 m at σ 0 pooled over 960 frames of both layouts "
+    "(3.17x, target 1.3x; Eixample 15.36 vs 4.74 m, old town 9.69 vs 3.17 m; 1eaeddc on an AMD EPYC): Eixample seq_000 "
+    "locks on a look-alike 40 m off (R@10 m 0.05 at σ 30), the frames before a first PnP position report the smoothed "
+    "σ-30 fixes",
 )
 def test_spotter_gps_mean_ape_at_sigma30_at_most_1_3_times_sigma0_pooled(both):
     s0 = sum(lay.ape_sum("gps0") for lay in both) / sum(lay.with_estimate("gps0") for lay in both)
