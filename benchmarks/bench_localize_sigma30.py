@@ -37,6 +37,7 @@ from bench_oldtown_diagnosis import LAYOUTS, build_settings, catalog_name, prepa
 from spotter.bench.gps_noise import with_recorded_gps_noise  # noqa: E402
 from spotter.bench.machine import write_raw_report  # noqa: E402
 from spotter.config import SpotterConfig  # noqa: E402
+from spotter.eval.metrics import track_lost  # noqa: E402
 from spotter.geo import Projector  # noqa: E402
 from spotter.localize.memo import FrameMemo  # noqa: E402
 from spotter.localize.run import build_localizer, frame_inputs  # noqa: E402
@@ -59,19 +60,6 @@ VARIANTS = {
 }
 CLASSES = ("no_filter", "filter_off", "filter_ok")
 LOST_FRAMES, LOST_M = 15, 10.0  # tests/test_localize_seeds.py's lost track: 3 s beyond 10 m, or never within
-
-
-def lost(err: np.ndarray) -> bool:
-    """Never within LOST_M of the truth, or LOST_FRAMES frames in a row beyond it after the first time within."""
-    near = err <= LOST_M
-    if not near.any():
-        return True
-    run = 0
-    for ok in near[int(np.argmax(near)) :]:
-        run = 0 if ok else run + 1
-        if run >= LOST_FRAMES:
-            return True
-    return False
 
 
 def run(store: TileStore, folder: Path, mode: str, cfg: SpotterConfig, memo: FrameMemo, truth: np.ndarray):
@@ -146,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
                     memo_path.write_bytes(pickle.dumps(memo))
             for name in variants:
                 s = {kind: pooled(v) for kind, v in res[name].items()}
-                s["free30_lost"] = [lost(e) for e in res[name]["free30"]]
+                s["free30_lost"] = [track_lost(e, LOST_M, LOST_FRAMES) for e in res[name]["free30"]]
                 s["gps30_classes"] = {
                     c: {"frames": len(v), "ape_mean": round(float(np.mean(v)), 2) if v else None}
                     for c, v in classes[name].items()

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from spotter.eval.metrics import score
+from spotter.eval.metrics import score, track_lost
 from spotter.eval.trajectory import read_trajectory
 from spotter.geo import Projector
 from spotter.localize.sequence import read_ground_truth
@@ -118,3 +118,17 @@ def test_ape_uses_utm_metres():
     fe = frame_errors(p, [GroundTruthPose("0", 0.0, lat, lon, None)])
     assert fe.ape[0] == pytest.approx(5.0, abs=1e-6)
     assert np.allclose(fe.gt_xy[0], [E0, N0], atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("ape", "lost"),
+    [
+        ([50.0, 20.0, 9.0] + [11.0] * 14 + [2.0], False),  # 14 frames beyond after the first within: kept
+        ([50.0, 9.0] + [11.0] * 15, True),  # 15 in a row beyond after the first within: lost
+        ([30.0] * 40, True),  # never within 10 m
+        ([9.0] + [np.nan] * 15, True),  # frames without an estimate count as beyond
+        ([40.0] * 30 + [10.0] + [12.0] * 14, False),  # a late lock is kept; 10 m is within
+    ],
+)
+def test_track_lost_by_hand(ape, lost):
+    assert track_lost(np.array(ape)) is lost

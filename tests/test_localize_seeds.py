@@ -42,7 +42,7 @@ import pytest
 
 from spotter.bench.gps_noise import with_recorded_gps_noise
 from spotter.bench.suites import GPS_MEDIUM, GPS_POOR
-from spotter.eval.metrics import frame_errors
+from spotter.eval.metrics import frame_errors, track_lost
 from spotter.eval.trajectory import read_trajectory
 from spotter.geo import Projector, utm_epsg_for
 from spotter.localize.sequence import read_ground_truth
@@ -99,19 +99,6 @@ def _gps_errors(seq: Path) -> np.ndarray:
         ge, gn = proj.to_utm(gt[frame].lat, gt[frame].lon)
         out.append(math.hypot(float(e) - float(ge), float(n) - float(gn)))
     return np.asarray(out)
-
-
-def _lost(ape: np.ndarray) -> bool:
-    """Whether a GPS-free track was lost: never within LOST_M, or LOST_FRAMES frames in a row beyond it after."""
-    near = np.nan_to_num(ape, nan=np.inf) <= LOST_M
-    if not near.any():
-        return True
-    run = 0
-    for ok in near[int(np.argmax(near)) :]:
-        run = 0 if ok else run + 1
-        if run >= LOST_FRAMES:
-            return True
-    return False
 
 
 class Layout:
@@ -175,7 +162,7 @@ class Layout:
         return self.ape_sum(kind) / self.with_estimate(kind)
 
     def lost(self) -> list[bool]:
-        return [_lost(a) for a in self.ape["free30"]]
+        return [track_lost(a, LOST_M, LOST_FRAMES) for a in self.ape["free30"]]
 
     def summary(self) -> dict:
         out = {

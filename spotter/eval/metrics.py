@@ -63,6 +63,20 @@ def frame_errors(pred: list[PredictedPose], gt: list[GroundTruthPose]) -> FrameE
     return FrameErrors([g.frame for g in gt], gt_xy, est, ape)
 
 
+def track_lost(ape: np.ndarray, within_m: float = 10.0, frames: int = 15) -> bool:
+    """Whether a track was lost (issue 15): no frame ever within `within_m` of the truth, or, after the first that
+    is, `frames` frames in a row beyond it (15 frames: 3 s at 5 FPS). A frame without an estimate (NaN) is beyond."""
+    near = np.nan_to_num(np.asarray(ape, dtype=np.float64), nan=np.inf) <= within_m
+    if not near.any():
+        return True
+    run = 0
+    for ok in near[int(np.argmax(near)) :]:
+        run = 0 if ok else run + 1
+        if run >= frames:
+            return True
+    return False
+
+
 def fps(pred: list[PredictedPose]) -> float | None:
     """Frames per second from the per-frame processing times recorded by localize (None if absent)."""
     ms = [p.ms_total for p in pred if p.ms_total is not None]
