@@ -3,7 +3,8 @@
 One whole tile per layout (Eixample's busiest, the old town's and Helsinki's 132-viewpoint tiles, as
 `benchmarks/bench_lifting.py` measures them) is built from the map as mapped and the crops' reported poses (what a
 user has), the map registered onto those poses (`lift.register_map` with its local field, the default), and every
-stored landmark is scored against the true walls. The target is at most 0.5 m median and 1.5 m p90, pooled over the layouts.
+stored landmark is scored against the true walls. The target is at most 0.5 m median and 1.5 m p90, pooled over the
+layouts.
 """
 
 from __future__ import annotations
