@@ -148,14 +148,11 @@ class GpsTrack:
     def __init__(self, cfg: LocalizerConfig) -> None:
         self.cfg = cfg
         self.kf: KalmanFilter2D | None = None
-        self._walked = 0.0  # metres the walk may have moved the position since the last predict
 
     def step(self, dt: float, odo: tuple[float, float] | None) -> None:
         """Advance one frame: Δt without odometry (v_max·Δt of walk), else the odometry step's length."""
-        self._walked += math.hypot(*odo) if odo is not None else self.cfg.v_max_mps * dt
         if self.kf is not None:
-            self.kf.predict(self._walked)
-        self._walked = 0.0
+            self.kf.predict(math.hypot(*odo) if odo is not None else self.cfg.v_max_mps * dt)
 
     def add(self, easting: float, northing: float, sigma_m: float) -> None:
         """Fuse one GPS fix (the first starts the filter at its reported σ)."""
