@@ -259,7 +259,7 @@ def test_refuses_unknown_schema_version(cat, root_json, tmp_path):
         tuf_repo.publish_metadata(cat.root)
     write_bundle(cat, cat.records(), tmp_path / "s.bundle")
     assert refusal(tmp_path / "s.bundle", BundleTrust(root=root_json)) == (
-        f"bundle s.bundle: tile {TIDS[0]} has unknown schema_version 7 (this reader supports 1, 2, 3)"
+        f"bundle s.bundle: tile {TIDS[0]} has unknown schema_version 7 (this reader supports 1, 2, 3, 4)"
     )
 
 

@@ -174,5 +174,5 @@ def test_tile_with_unknown_schema_version(tmp_path, run_cli):
     seq = _sequence(tmp_path / "seq", "frame,t,image", ["0,0.0,frames/0.png"])
     before = snapshot(cat.root)
     res = run_cli("localize", "--db", cat.root, "--sequence", seq, "--mode", "free", "--out", tmp_path / "t.csv")
-    one_line_error(res, f"tile {TIDS[0]}: unknown schema_version 99 (this reader supports 1, 2, 3)")
+    one_line_error(res, f"tile {TIDS[0]}: unknown schema_version 99 (this reader supports 1, 2, 3, 4)")
     assert snapshot(cat.root) == before and not (tmp_path / "t.csv").exists()

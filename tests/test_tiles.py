@@ -141,7 +141,7 @@ def test_unknown_schema_version_is_refused(tmp_path):
     tile = make_tile()
     write_tile(tile, tmp_path)
     blob = with_root_attributes(tmp_path / tile_filename(tile.tile_id), schema_version=7)
-    msg = "tile 32635_1540_26688_250: unknown schema_version 7 (this reader supports 1, 2, 3)"
+    msg = "tile 32635_1540_26688_250: unknown schema_version 7 (this reader supports 1, 2, 3, 4)"
     with pytest.raises(InputError) as e1:
         read_tile(blob)
     assert str(e1.value) == msg
@@ -187,7 +187,10 @@ def test_bad_csr_and_dtype_are_input_errors(tmp_path):
     tile.kp_offsets[-1] = 99
     with pytest.raises(InputError, match="kp_offsets is not a CSR index over 12 keypoints"):
         write_tile(tile, tmp_path)
-    with pytest.raises(InputError, match="descriptor dtype must be one of float16, int8, pq8, pq16, pq32, got 'int4'"):
+    with pytest.raises(
+        InputError,
+        match="descriptor dtype must be one of float16, int8, pq8, pq16, pq32, opq8, opq16, opq32, got 'int4'",
+    ):
         write_tile(make_tile(), tmp_path, descriptor_dtype="int4")
     with pytest.raises(InputError, match="tile file not found"):
         read_tile(tmp_path / "missing.zarr.zip")
@@ -273,3 +276,42 @@ def test_pq_on_too_few_descriptors_stores_int8(tmp_path):
     write_tile(tile, tmp_path, descriptor_dtype="pq16")
     head = read_tile_header(tmp_path / tile_filename(tile.tile_id))
     assert head["descriptor_dtype"] == "int8"
+
+
+def test_opq_decode_rotates_back_and_normalises():
+    # codes (3, 4) pick y = (3, 4); x = y @ R with R a quarter turn = (-4, 3), length 5 -> (-0.8, 0.6)
+    centroids = np.tile(np.arange(256, dtype=np.float32), (2, 1)).reshape(2, 256, 1)
+    codes = np.array([[3, 4]], dtype=np.uint8)
+    rotation = np.array([[0.0, 1.0], [-1.0, 0.0]], np.float32)
+    np.testing.assert_allclose(pq.decode(codes, centroids, rotation), [[-0.8, 0.6]], rtol=0, atol=1e-7)
+    assert pq.rotated("opq16") and not pq.rotated("pq16") and pq.subvectors("opq16") == 16
+
+
+def _correlated(tile: TileData, seed: int = 3) -> None:
+    """Give the tile unit descriptors whose variance lies in 8 directions mixed over all 64 dimensions, as a
+    learned descriptor's does (plain PQ spends each sub-vector's 256 centroids on a share of it)."""
+    rng = np.random.default_rng(seed)
+    mix, _ = np.linalg.qr(rng.normal(size=(64, 64)))
+    z = rng.normal(size=(len(tile.kp_desc), 64)) * np.r_[np.full(8, 1.0), np.full(56, 0.05)]
+    d = z @ mix.T
+    tile.kp_desc = (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float16)
+
+
+def test_opq16_tile_stores_codes_and_a_rotation_and_codes_closer_than_pq16(tmp_path):
+    tile = make_tile(per_vp=(1500, 1000, 1500))
+    _correlated(tile)
+    p16, o16 = tmp_path / "p.zarr.zip", tmp_path / "o.zarr.zip"
+    write_tile(tile, p16, descriptor_dtype="pq16")
+    write_tile(tile, o16, descriptor_dtype="opq16")
+    head = read_tile_header(o16)
+    assert head["descriptor_dtype"] == "opq16" and head["schema_version"] == SCHEMA_VERSION == 4
+    raw = read_tile(o16, dequantize=False).kp_desc
+    assert raw.dtype == np.uint8 and raw.shape == (4000, 16)
+    with zipfile.ZipFile(o16) as z:
+        assert {n.split("/")[0] for n in z.namelist()} >= {"pq_centroids", "pq_rotation"}
+    want = tile.kp_desc.astype(np.float32)
+    cos = {p: np.sum(read_tile(p).kp_desc.astype(np.float32) * want, axis=1) for p in (p16, o16)}
+    back = read_tile(o16).kp_desc.astype(np.float32)
+    np.testing.assert_allclose(np.linalg.norm(back, axis=1), 1.0, atol=2e-3)  # unit length (float16)
+    # measured: mean cosine to the built descriptor pq16 0.949, opq16 0.992 (a sixth of the loss)
+    assert cos[o16].mean() >= 0.98 and 1.0 - cos[o16].mean() <= 0.3 * (1.0 - cos[p16].mean())

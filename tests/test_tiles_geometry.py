@@ -9,6 +9,8 @@ from zarr.storage import ZipStore
 
 from spotter.config import SpotterConfig
 from spotter.errors import InputError
+from spotter.tiles.geometry import RAY_TOLERANCE_M, anchors, unit_rays
+from spotter.tiles.schema import SCHEMA_VERSION
 from spotter.tiles.store import read_tile, read_tile_header, tile_filename, write_tile
 from tests.test_tiles import assert_same_tile, make_tile, with_root_attributes
 
@@ -46,7 +48,7 @@ def test_compact_stores_fixed_point_relative_to_the_camera(tmp_path):
     assert raw["kp_xyz"].dtype == np.int16 and raw["kp_xyz"].tolist() == [[300, -1000, 985]]
     assert raw["kp_conf"].dtype == np.uint8 and raw["kp_conf"].tolist() == [51]
     back = read_tile(path)
-    assert back.attrs["keypoint_geometry"] == "compact" and back.attrs["schema_version"] == 3
+    assert back.attrs["keypoint_geometry"] == "compact" and back.attrs["schema_version"] == SCHEMA_VERSION
     assert back.kp_xy.dtype == back.kp_xyz.dtype == back.kp_conf.dtype == np.float32
     np.testing.assert_allclose(back.kp_xy, [[12.34375, 600.0]], rtol=0, atol=1e-6)
     np.testing.assert_allclose(back.kp_xyz, [[103.0, 40.0, 12.35]], rtol=0, atol=1e-5)
@@ -101,11 +103,59 @@ def test_schema_2_tiles_still_read(tmp_path):
 def test_unknown_geometry_is_a_one_line_input_error(tmp_path):
     with pytest.raises(InputError) as e:
         SpotterConfig().override({"features": {"keypoint_geometry": "int4"}})
-    assert str(e.value) == "config key 'features.keypoint_geometry' must be one of float32, compact, got 'int4'"
+    assert str(e.value) == "config key 'features.keypoint_geometry' must be one of float32, compact, ray, got 'int4'"
     with pytest.raises(InputError) as e:
         write_tile(make_tile(), tmp_path, keypoint_geometry="int4")
-    assert str(e.value) == "keypoint geometry must be one of float32, compact, got 'int4'"
+    assert str(e.value) == "keypoint geometry must be one of float32, compact, ray, got 'int4'"
     assert not list(tmp_path.iterdir())
     assert SpotterConfig().override({"features": {"keypoint_geometry": "compact"}}).features.keypoint_geometry == (
         "compact"
     )
+
+
+def _on_rays(tile, ranges):
+    """Put each keypoint of the tile on the ray of its pixel through its viewpoint's camera, `ranges` metres out."""
+    dirs = unit_rays(tile.kp_xy.astype(np.float64), tile.kp_offsets, tile.viewpoints)
+    cams = anchors(tile.kp_offsets, tile.viewpoints, tile.origin)
+    tile.kp_xyz = (cams + dirs * np.asarray(ranges, np.float64)[:, None]).astype(np.float32)
+
+
+def test_ray_stores_one_range_per_keypoint_and_rebuilds_the_point(tmp_path):
+    # camera at (100, 50, 2.5), heading 0 (north), pitch 0, 640x480 at 90 degrees: f = 320, centre (320, 240).
+    # pixel (480, 240) looks along (0.5, 1, 0) / |.|; the point 11.1803 m out is (105, 60, 2.5) -> 1118 cm; the
+    # reader rebuilds 11.18 x (0.44721, 0.89443, 0) = (4.99985, 9.99970, 0) from the camera
+    tile = _one_point_tile((480.0, 240.0), (105.0, 60.0, 2.5), 0.2)
+    tile.viewpoints["heading"][0], tile.viewpoints["pitch"][0] = 0.0, 0.0
+    path = tmp_path / "r.zarr.zip"
+    write_tile(tile, path, keypoint_geometry="ray")
+    raw = _raw(path)
+    assert raw["kp_xy"].tolist() == [[15360, 7680]] and raw["kp_conf"].tolist() == [51]
+    assert raw["kp_xyz"].dtype == np.uint16 and raw["kp_xyz"].tolist() == [1118]
+    back = read_tile(path)
+    assert back.attrs["keypoint_geometry"] == "ray" and back.attrs["schema_version"] == 4
+    np.testing.assert_allclose(back.kp_xyz, [[104.99985, 59.9997, 2.5]], rtol=0, atol=2e-5)
+
+
+def test_ray_round_trip_is_within_a_centimetre_and_smaller_than_compact(tmp_path):
+    tile = make_tile(per_vp=(300, 200, 100))
+    _on_rays(tile, np.random.default_rng(5).uniform(3.0, 120.0, 600))
+    compact, ray = tmp_path / "c.zarr.zip", tmp_path / "r.zarr.zip"
+    write_tile(tile, compact, keypoint_geometry="compact")
+    write_tile(tile, ray, keypoint_geometry="ray")
+    back = read_tile(ray)
+    assert back.attrs["keypoint_geometry"] == "ray"
+    err = np.linalg.norm(back.kp_xyz - tile.kp_xyz, axis=1)
+    # half a centimetre of range and 1/64 px of pixel (at most 120 m x 1/64 / 320 = 5.9 mm), plus float32
+    assert err.max() <= RAY_TOLERANCE_M and err.max() > 0.003
+    assert np.abs(back.kp_xy - tile.kp_xy).max() <= XY_TOL
+    assert ray.stat().st_size < compact.stat().st_size
+
+
+def test_a_point_off_its_ray_keeps_the_tile_compact(tmp_path):
+    tile = make_tile(per_vp=(300, 200, 100))
+    _on_rays(tile, np.full(600, 20.0))
+    tile.kp_xyz[7] += np.float32(0.05)  # 8.7 cm off its ray (a point triangulated from several views)
+    path = tmp_path / "r.zarr.zip"
+    write_tile(tile, path, keypoint_geometry="ray")
+    assert read_tile_header(path)["keypoint_geometry"] == "compact"
+    assert np.abs(read_tile(path).kp_xyz - tile.kp_xyz).max() <= XYZ_TOL

@@ -14,9 +14,10 @@ from typing import Any
 import numpy as np
 
 # 2: descriptors may be product-quantised ('pqM' dtypes, `spotter.tiles.pq`); 3: keypoint geometry may be fixed
-# point (attribute keypoint_geometry 'compact', `spotter.tiles.geometry`; absent in 1 and 2: float32)
-SCHEMA_VERSION = 3
-READABLE_SCHEMA_VERSIONS = (1, 2, 3)
+# point (attribute keypoint_geometry 'compact', `spotter.tiles.geometry`; absent in 1 and 2: float32); 4: descriptors
+# may be 'opqM' (a rotation before PQ, array pq_rotation) and keypoint geometry 'ray' (one range per keypoint)
+SCHEMA_VERSION = 4
+READABLE_SCHEMA_VERSIONS = (1, 2, 3, 4)
 
 
 def readable_schema(version: object) -> bool:

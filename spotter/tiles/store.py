@@ -36,7 +36,7 @@ from spotter.tiles.schema import (
 )
 
 TILE_SUFFIX = ".zarr.zip"
-DESCRIPTOR_DTYPES = ("float16", "int8", "pq8", "pq16", "pq32")
+DESCRIPTOR_DTYPES = ("float16", "int8", "pq8", "pq16", "pq32", "opq8", "opq16", "opq32")
 # Rows per chunk for the per-keypoint arrays; each array is then a single shard (one zip member).
 KEYPOINT_CHUNK_ROWS = 8192
 _NUMERIC_SHUFFLE = {1: "bitshuffle", 2: "shuffle", 4: "shuffle", 8: "shuffle"}
@@ -70,7 +70,8 @@ def write_tile(
     `path` is the destination file, or an existing folder (the file is then `<tile_id>.zarr.zip` in it).
     `descriptor_dtype` is float16 (default, or `tile.attrs["descriptor_dtype"]`), int8 (quantised with
     one scale per tile, stored in the attributes) or pqM (M bytes per descriptor with the tile's own product
-    quantiser, see `spotter.tiles.pq`; a tile with too few descriptors to train one is stored int8).
+    quantiser, opqM the same after a rotation learned on the tile, see `spotter.tiles.pq`; a tile with too few
+    descriptors to train one is stored int8).
     `keypoint_geometry` is float32 (default, or `tile.attrs["keypoint_geometry"]`) or compact (fixed point, see
     `spotter.tiles.geometry`; a tile whose values do not fit is stored float32).
     """
@@ -86,13 +87,13 @@ def write_tile(
     stored = geometry.encode(geom, tile.kp_xy, tile.kp_xyz, tile.kp_conf, tile.kp_offsets, tile.viewpoints, tile.origin)
     if pq.subvectors(dtype) and len(tile.kp_desc) < pq.MIN_TRAINING:
         dtype = "int8"
-    desc, scale, centroids = _encode_descriptors(tile.kp_desc, dtype)
+    desc, scale, centroids, rotation = _encode_descriptors(tile.kp_desc, dtype)
     attrs = _structural_attrs(tile, desc, dtype, scale, stored.geometry)
     with atomic_path(path) as tmp:
         tmp.unlink()  # ZipStore creates the file itself
         store = ZipStore(tmp, mode="w")
         try:
-            _write_group(store, tile, desc, centroids, stored, attrs)
+            _write_group(store, tile, desc, (centroids, rotation), stored, attrs)
         finally:
             store.close()
         digest = sha256_file(tmp)
@@ -137,7 +138,9 @@ def _read_group(group: zarr.Group, dequantize: bool) -> TileData:
     if dequantize and attrs["descriptor_dtype"] == "int8":
         desc = (desc.astype(np.float32) * np.float32(attrs["descriptor_scale"])).astype(np.float16)
     elif dequantize and pq.subvectors(attrs["descriptor_dtype"]):
-        desc = pq.decode(desc, _load(group["pq_centroids"]).astype(np.float32)).astype(np.float16)
+        centroids = _load(group["pq_centroids"]).astype(np.float32)
+        rotation = _load(group["pq_rotation"]).astype(np.float32) if pq.rotated(attrs["descriptor_dtype"]) else None
+        desc = pq.decode(desc, centroids, rotation).astype(np.float16)
     kp_offsets = _load(group["kp_offsets"])
     origin = (float(attrs["origin"][0]), float(attrs["origin"][1]))
     stored = geometry.StoredGeometry(
@@ -250,18 +253,19 @@ def _check_shapes(tile: TileData) -> None:
             raise InputError(f"tile {tile.tile_id}: viewpoint field '{name}' missing or not {v} long")
 
 
-def _encode_descriptors(desc: np.ndarray, dtype: str) -> tuple[np.ndarray, float, np.ndarray | None]:
-    """(stored descriptors, int8 scale, pq centroids or None) of the tile's descriptors in `dtype`."""
+def _encode_descriptors(desc: np.ndarray, dtype: str) -> tuple[np.ndarray, float, np.ndarray | None, np.ndarray | None]:
+    """(stored descriptors, int8 scale, pq centroids or None, opq rotation or None) of the tile's descriptors in
+    `dtype`; centroids and rotation float16."""
     if dtype == "float16":
-        return np.asarray(desc, dtype=np.float16), 1.0, None
+        return np.asarray(desc, dtype=np.float16), 1.0, None, None
     m = pq.subvectors(dtype)
     if m:
-        codes, centroids = pq.train_and_encode(desc, m)
-        return codes, 1.0, centroids.astype(np.float16)
+        codes, centroids, rotation = pq.train_and_encode(desc, m, rotate=pq.rotated(dtype))
+        return codes, 1.0, centroids.astype(np.float16), None if rotation is None else rotation.astype(np.float16)
     d = np.asarray(desc, dtype=np.float32)
     peak = float(np.abs(d).max()) if d.size else 0.0
     scale = peak / 127.0 if peak > 0 else 1.0
-    return np.clip(np.round(d / scale), -127, 127).astype(np.int8), scale, None
+    return np.clip(np.round(d / scale), -127, 127).astype(np.int8), scale, None, None
 
 
 def _structural_attrs(
@@ -290,7 +294,7 @@ def _write_group(
     store: ZipStore,
     tile: TileData,
     desc: np.ndarray,
-    centroids: np.ndarray | None,
+    codebook: tuple[np.ndarray | None, np.ndarray | None],
     stored: geometry.StoredGeometry,
     attrs: dict[str, Any],
 ) -> None:
@@ -303,8 +307,11 @@ def _write_group(
     _put(group, "kp_offsets", np.asarray(tile.kp_offsets, dtype=np.int64))
     _put(group, "kp_xy", stored.kp_xy)
     _put(group, "kp_desc", desc)
+    centroids, rotation = codebook
     if centroids is not None:
         _put(group, "pq_centroids", centroids)
+    if rotation is not None:
+        _put(group, "pq_rotation", rotation)
     _put(group, "kp_xyz", stored.kp_xyz)
     _put(group, "kp_conf", stored.kp_conf)
     gr = group.create_group("graph")
