@@ -1,5 +1,10 @@
 """`build_region`: region -> map -> viewpoints by tile -> codebook (once, versioned) -> tiles on Dask -> publish.
 
+Tiles are submitted longest first. A build that trains the region's codebook submits the training first and each
+tile as an extract task (everything but the global descriptors) and a finish task that waits for the codebook, so
+the workers extract tiles while the codebook trains instead of waiting for it. The summary keeps every task's
+interval on the workers (`timeline`), from which `flows.throughput` says where the workers stood idle.
+
 Idempotent: a tile whose published record matches the region's config hash, codebook and OSM source (and
 whose file verifies) is skipped, so a crashed or interrupted run resumes where it stopped. Each finished tile
 is published as soon as it is done (one catalog version per tile), so a crash loses only tiles in flight.
@@ -13,6 +18,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import dask
 from prefect import flow, get_run_logger
 from prefect.futures import PrefectFuture
 from prefect_dask import DaskTaskRunner
@@ -24,13 +30,16 @@ from spotter.config import SpotterConfig
 from spotter.eval.landmarks import filtered_share, summarise_histograms
 from spotter.flows.progress import BuildProgress, report
 from spotter.region import RegionSpec, load_map, region_viewpoints
-from spotter.tasks.build import build_tile_task, viewpoints_to_params
-from spotter.tasks.codebook import ensure_codebook
+from spotter.tasks.build import build_tile_task, extract_tile_task, finish_tile_task, viewpoints_to_params
+from spotter.tasks.codebook import await_codebook, current_codebook, submit_codebook, with_new_codebook
 
 # No tile finished for this long means the build is stuck (a lost worker, a hung fetch): it fails naming the
 # tiles still unfinished instead of waiting forever. A tile takes seconds to a few minutes; this is generous.
 TILE_STALL_TIMEOUT_S = 1800.0
 RESULT_TIMEOUT_S = 60.0  # fetching the small summary of a tile that is already done
+# Dask priorities (higher first): the codebook, then any tile ready to finish, then the tiles longest first (-rank)
+CODEBOOK_PRIORITY = 2
+FINISH_PRIORITY = 1
 
 
 class BuildStalled(TimeoutError):
@@ -70,6 +79,8 @@ def _is_current(cat: Catalog, rec: TileRecord | None, config_hash: str, codebook
 
 def release(future: Any) -> None:
     """Drop the Dask future once its result is in: a worker lost later would otherwise recompute the tile."""
+    if future is None:
+        return
     wrapped = getattr(future, "wrapped_future", None)
     if hasattr(wrapped, "release"):
         wrapped.release()
@@ -93,7 +104,7 @@ def build_region(
 
     The build fails (BuildStalled, naming the unfinished tiles) when no tile finishes for `stall_timeout_s`.
     """
-    start = time.perf_counter()
+    start, started_at = time.perf_counter(), time.time()
     logger = get_run_logger()
     region = RegionSpec.from_dict(spec)
     cfg = SpotterConfig.from_dict(config)
@@ -101,9 +112,44 @@ def build_region(
     cat.clean_staging()
     mapdata = load_map(region, cfg)
     groups = region_viewpoints(region, cfg, cat.root / "cache" / "imagery")
-    codebook_start = time.perf_counter()
-    codebook_id, codebooks = ensure_codebook(cat, region, cfg, groups)
-    codebook_s = time.perf_counter() - codebook_start
+    codebook_id, codebooks = current_codebook(cat, region, cfg)
+    training = None
+    if codebook_id is None:
+        with dask.annotate(priority=CODEBOOK_PRIORITY):
+            training = submit_codebook(cat, region, cfg, groups)
+    existing = {r.tile_id: r for r in cat.records()}
+    if only_tiles is not None:
+        todo = [t for t in sorted(only_tiles) if t in groups]
+    else:  # with a codebook to train no tile is current: a current one was built with a codebook still current
+        todo = [
+            t
+            for t in sorted(groups)
+            if codebook_id is None
+            or not _is_current(cat, existing.get(t), cfg.hash(), codebook_id, mapdata.source.sha256)
+        ]
+    todo = longest_first(todo, groups)
+    progress = BuildProgress(region=region.name, tiles_total=len(todo), tiles_skipped=len(groups) - len(todo))
+    report(progress)
+    logger.info("%s: %d tiles to build, %d current", region.name, len(todo), progress.tiles_skipped)
+    args = (region.to_dict(), cat.location)
+    extracts: dict[str, PrefectFuture] = {}  # tile -> its extract task, while a codebook trains
+    futures = []
+    for rank, t in enumerate(todo):
+        vps = viewpoints_to_params(groups[t])
+        with dask.annotate(priority=-rank):  # Dask starts the tasks it has in this order
+            if training is None:
+                futures.append(build_tile_task.submit(t, vps, *args, cfg.to_dict(), codebook_id))
+                continue
+            extracts[t] = extract_tile_task.submit(t, vps, *args, cfg.to_dict(), None)  # while the codebook trains
+        with dask.annotate(priority=FINISH_PRIORITY):  # a finish runs before new extracts: extracted tiles wait little
+            futures.append(finish_tile_task.submit(t, extracts[t], *args, training))
+    timeline: list[dict[str, Any]] = []  # the tasks' intervals on the workers
+    if training is not None:
+        trained = await_codebook(training, region)
+        release(training)
+        codebook_id = trained["codebook_id"]
+        codebooks = with_new_codebook(codebooks, codebook_id, region, cfg)
+        timeline.append({"task": "codebook", **trained["timing"]})
     cat.set_region(
         region.name,
         {
@@ -117,40 +163,28 @@ def build_region(
             "codebooks": codebooks,
         },
     )
-    existing = {r.tile_id: r for r in cat.records()}
-    if only_tiles is not None:
-        todo = [t for t in sorted(only_tiles) if t in groups]
-    else:
-        todo = [
-            t
-            for t in sorted(groups)
-            if not _is_current(cat, existing.get(t), cfg.hash(), codebook_id, mapdata.source.sha256)
-        ]
-    progress = BuildProgress(region=region.name, tiles_total=len(todo), tiles_skipped=len(groups) - len(todo))
-    report(progress)
-    logger.info("%s: %d tiles to build, %d current", region.name, len(todo), progress.tiles_skipped)
-    futures = [
-        build_tile_task.submit(
-            t, viewpoints_to_params(groups[t]), region.to_dict(), cat.location, cfg.to_dict(), codebook_id
-        )
-        for t in todo
-    ]
     tile_of = {f.task_run_id: t for f, t in zip(futures, todo, strict=True)}
     built, failed, counts, histograms = [], {}, [], []
     for future in finished(futures, tile_of, stall_timeout_s):
+        tile_id = tile_of[future.task_run_id]
+        extract = extracts.pop(tile_id, None)
         try:
             summary = future.result(timeout=RESULT_TIMEOUT_S)
         except Exception as exc:  # a tile that failed all its retries; the others carry on
+            cause = upstream_error(extract) or exc  # a finish that never ran: the extract's own error
             release(future)
-            failed[tile_of[future.task_run_id]] = f"{type(exc).__name__}: {exc}"
+            release(extract)
+            failed[tile_id] = f"{type(cause).__name__}: {cause}"
             progress.tiles_failed += 1
             report(progress)
             continue
         release(future)
+        release(extract)
         version = cat.publish([staged_from_summary(summary)])
         counts.append(summary["counts"])
         if summary["landmark_error_hist"] is not None:
             histograms.append(summary["landmark_error_hist"])
+        timeline.extend({"task": "tile", "tile_id": tile_id, **interval} for interval in summary["tasks"])
         built.append(
             {
                 "tile_id": summary["tile_id"],
@@ -178,9 +212,28 @@ def build_region(
         "viewpoint_failures": progress.viewpoint_failures,
         "filtered_share": filtered_share(counts),
         "landmark_error_m": summarise_histograms(histograms).to_dict() if histograms else None,
-        "codebook_s": codebook_s,  # the wait for the codebook (training it, or finding it current)
+        "codebook_s": sum(i["seconds"] for i in timeline if i["task"] == "codebook"),  # training it, on a worker
+        "flow_started_at": started_at,
         "flow_s": time.perf_counter() - start,
+        "timeline": sorted(timeline, key=lambda i: i["started_at"]),
     }
+
+
+def longest_first(tiles: list[str], groups: dict[str, list[Any]]) -> list[str]:
+    """The order to run the tiles in: most viewpoints first (ties by tile id), so that no long tile starts last
+    while the other workers run out of work."""
+    return sorted(tiles, key=lambda t: (-len(groups[t]), t))
+
+
+def upstream_error(extract: PrefectFuture | None) -> BaseException | None:
+    """The error of a tile's failed extract task (its finish task then never ran); None when it did not fail."""
+    if extract is None:
+        return None
+    try:
+        extract.result(timeout=RESULT_TIMEOUT_S)
+    except Exception as exc:
+        return exc
+    return None
 
 
 def task_runner(dask_address: str | None, workers: int) -> DaskTaskRunner:

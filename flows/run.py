@@ -7,6 +7,7 @@ the worker's Prefect API, and a Dask cluster like the CLI's.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -20,7 +21,7 @@ from spotter.errors import InputError
 from spotter.flows.build_region import build_region, task_runner
 from spotter.flows.progress import BuildProgress, progress_listener
 from spotter.flows.refresh import refresh_stale
-from spotter.flows.runtime import catalog_from_env, dask_cluster, prefect_api, refresh_lock, scratch_dir
+from spotter.flows.runtime import build_services, catalog_from_env, dask_cluster, refresh_lock, scratch_dir
 from spotter.flows.throughput import build_throughput
 from spotter.region import RegionSpec, load_map, make_region_provider, resolve_config
 
@@ -40,17 +41,21 @@ def run_build(
     load_map(spec, cfg)
     cat = Catalog.create(catalog_dir)
     make_region_provider(spec, cfg, cat.root / "cache" / "imagery")
-    with prefect_api() as api, dask_cluster(workers, dask_address, scratch_dir(cat.root)) as cluster:
+    start = time.perf_counter()
+    with build_services(workers, dask_address, scratch_dir(cat.root)) as (api, cluster):
         if on_start:
             on_start(api.ui_url, cluster.dashboard)
         with progress_listener(on_progress or (lambda p: None)):
             flow = build_region.with_options(task_runner=task_runner(cluster.address, workers))
-            return with_throughput(flow(spec.to_dict(), cat.location, cfg.to_dict()), cluster.workers)
+            startup_s = time.perf_counter() - start
+            summary = flow(spec.to_dict(), cat.location, cfg.to_dict())
+            return with_throughput(summary, cluster.workers, startup_s)
 
 
-def with_throughput(summary: dict[str, Any], workers: int) -> dict[str, Any]:
-    """The build summary with its `throughput` (CPU-s per viewpoint, busy and orchestration shares) added."""
-    return summary | {"throughput": build_throughput(summary, workers).to_dict()}
+def with_throughput(summary: dict[str, Any], workers: int, startup_s: float = 0.0) -> dict[str, Any]:
+    """The build summary with its `throughput` (CPU-s per viewpoint, busy and orchestration shares, the workers'
+    idle time) added; `startup_s`: the Prefect server's and the Dask cluster's start before the flow."""
+    return summary | {"throughput": build_throughput(summary, workers, startup_s).to_dict()}
 
 
 SPEC_KEYS = ("name", "region", "osm", "bbox", "imagery")
@@ -87,9 +92,12 @@ def build_on_dask(
     load_map(region, cfg)
     cat = Catalog.create(catalog)
     make_region_provider(region, cfg, cat.root / "cache" / "imagery")
+    start = time.perf_counter()
     with dask_cluster(workers, dask_address, scratch_dir(cat.root)) as cluster:
         flow_ = build_region.with_options(task_runner=task_runner(cluster.address, workers))
-        return with_throughput(flow_(region.to_dict(), cat.location, cfg.to_dict()), cluster.workers)
+        startup_s = time.perf_counter() - start
+        summary = flow_(region.to_dict(), cat.location, cfg.to_dict())
+        return with_throughput(summary, cluster.workers, startup_s)
 
 
 def run_refresh(
@@ -114,7 +122,7 @@ def run_refresh(
         stale = find_stale_tiles(cat.location, max_age_days, config, newer_imagery, profile)
     if not stale:
         return {"stale": {}, "builds": []}
-    with prefect_api() as api, dask_cluster(workers, dask_address, scratch_dir(cat.root)) as cluster:
+    with build_services(workers, dask_address, scratch_dir(cat.root)) as (api, cluster):
         if on_start:
             on_start(api.ui_url, cluster.dashboard)
         with progress_listener(on_progress or (lambda p: None)):

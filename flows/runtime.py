@@ -19,7 +19,7 @@ import tempfile
 import time
 import urllib.request
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,6 +31,10 @@ CLUSTER_CLOSE_TIMEOUT_S = 60.0  # how long local workers get to exit on their ow
 WORKER_START_TIMEOUT_S = 300.0  # a local worker that has not reached the scheduler by then fails the start
 CATALOG_ENV = "SPOTTER_CATALOG"  # the catalog folder a deployment run uses when no catalog_dir is given
 REFRESH_LOCK = ".refresh.lock"  # in the catalog folder: held by the one refresh running on it
+# The local scheduler sends a worker its next task only when the worker is free (Dask's default, 1.1, sends a
+# single-threaded worker a second one ahead): a tile's finish task, ready once its extract is done, then runs next
+# on the worker holding the extracted tile instead of waiting behind the extract the worker had already been sent.
+WORKER_SATURATION = 1.0
 
 
 def catalog_from_env(catalog_dir: str | None) -> str:
@@ -108,12 +112,18 @@ class PrefectApi:
 
 
 @contextmanager
-def prefect_api(home: Path | None = None) -> Iterator[PrefectApi]:
-    """Use the configured PREFECT_API_URL, or run one embedded server for the duration of the block."""
+def prefect_api(home: Path | None = None, alongside: AbstractContextManager[Any] | None = None) -> Iterator[PrefectApi]:
+    """Use the configured PREFECT_API_URL, or run one embedded server for the duration of the block.
+
+    `alongside` (the build's Dask cluster) is entered as soon as the embedded server's process is launched, with
+    PREFECT_API_URL already exported for local worker processes to inherit, so the workers start while the server
+    boots; it is exited at the end of the block, before the server stops.
+    """
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     configured = os.environ.get("PREFECT_API_URL")
     if configured:
-        yield PrefectApi(configured, configured.removesuffix("/api"), embedded=False)
+        with alongside or nullcontext():
+            yield PrefectApi(configured, configured.removesuffix("/api"), embedded=False)
         return
     home = Path(home or tempfile.mkdtemp(prefix="spotter-prefect-"))
     home.mkdir(parents=True, exist_ok=True)
@@ -124,18 +134,19 @@ def prefect_api(home: Path | None = None) -> Iterator[PrefectApi]:
     cmd = [sys.executable, "-m", "prefect", "server", "start", "--host", "127.0.0.1", "--port", str(port)]
     proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
     try:
-        deadline = time.monotonic() + SERVER_START_TIMEOUT_S
-        while not _healthy(api_url):
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"embedded Prefect server did not start; see {home / 'server.log'}")
-            time.sleep(0.3)
-        from prefect.settings import PREFECT_API_URL, temporary_settings
-
         os.environ["PREFECT_API_URL"] = api_url  # inherited by local Dask worker processes
         try:
-            with temporary_settings({PREFECT_API_URL: api_url}):
-                yield PrefectApi(api_url, f"http://127.0.0.1:{port}", embedded=True)
-                _flush_prefect_logs()
+            with alongside or nullcontext():
+                deadline = time.monotonic() + SERVER_START_TIMEOUT_S
+                while not _healthy(api_url):
+                    if proc.poll() is not None or time.monotonic() > deadline:
+                        raise RuntimeError(f"embedded Prefect server did not start; see {home / 'server.log'}")
+                    time.sleep(0.3)
+                from prefect.settings import PREFECT_API_URL, temporary_settings
+
+                with temporary_settings({PREFECT_API_URL: api_url}):
+                    yield PrefectApi(api_url, f"http://127.0.0.1:{port}", embedded=True)
+                    _flush_prefect_logs()
         finally:
             os.environ.pop("PREFECT_API_URL", None)
     finally:
@@ -146,6 +157,22 @@ def prefect_api(home: Path | None = None) -> Iterator[PrefectApi]:
             proc.kill()
             proc.wait()
         log.close()
+
+
+@contextmanager
+def build_services(workers: int, address: str | None, scratch: Path) -> Iterator[tuple[PrefectApi, DaskCluster]]:
+    """A build's Prefect API and Dask cluster (`prefect_api`, `dask_cluster`), the local workers starting while an
+    embedded Prefect server boots."""
+    started: list[DaskCluster] = []
+
+    @contextmanager
+    def cluster() -> Iterator[None]:
+        with dask_cluster(workers, address, scratch) as c:
+            started.append(c)
+            yield
+
+    with prefect_api(alongside=cluster()) as api:
+        yield api, started[0]
 
 
 def _flush_prefect_logs() -> None:
@@ -199,6 +226,7 @@ def _dask_temporary_directory(folder: Path) -> Iterator[None]:
 
 
 def _cluster(workers: int, address: str | None, scratch: Path) -> Iterator[DaskCluster]:
+    import dask
     from dask.distributed import Client, LocalCluster
 
     if address:
@@ -214,18 +242,19 @@ def _cluster(workers: int, address: str | None, scratch: Path) -> Iterator[DaskC
         raise InputError(f"--workers must be at least 1, got {workers}")
     # Prefect's logging setup re-enables distributed's INFO chatter in this process; the bar owns the terminal.
     logging.getLogger("distributed").setLevel(logging.WARNING)
-    cluster = LocalCluster(
-        n_workers=workers,
-        threads_per_worker=1,
-        processes=True,
-        host="127.0.0.1",
-        dashboard_address="127.0.0.1:0",
-        local_directory=str(scratch),
-        silence_logs=logging.WARNING,
-        death_timeout=WORKER_START_TIMEOUT_S,  # a worker process that cannot reach the scheduler gives up
-        # each worker's torch gets its share of the cores: N processes x all cores thrash on a small machine
-        env={"SPOTTER_TORCH_THREADS": os.environ.get("SPOTTER_TORCH_THREADS", str(max(1, _cores() // workers)))},
-    )
+    with dask.config.set({"distributed.scheduler.worker-saturation": WORKER_SATURATION}):  # read as it starts
+        cluster = LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address="127.0.0.1:0",
+            local_directory=str(scratch),
+            silence_logs=logging.WARNING,
+            death_timeout=WORKER_START_TIMEOUT_S,  # a worker process that cannot reach the scheduler gives up
+            # each worker's torch gets its share of the cores: N processes x all cores thrash on a small machine
+            env={"SPOTTER_TORCH_THREADS": os.environ.get("SPOTTER_TORCH_THREADS", str(max(1, _cores() // workers)))},
+        )
     try:
         yield DaskCluster(cluster.scheduler_address, cluster.dashboard_link, workers)
     finally:

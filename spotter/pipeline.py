@@ -52,6 +52,9 @@ class TileBuildResult:
     counts: dict[str, int]
     timings: dict[str, float] = field(default_factory=dict)
     cpu: dict[str, float] = field(default_factory=dict)
+    # built with the codebook deferred: each viewpoint's VLAD input descriptors, which `describe_tile` turns into
+    # the tile's global descriptors once the region's codebook is trained; None when the tile is complete
+    pending_global: list[np.ndarray] | None = None
 
 
 def effective_config(cfg: SpotterConfig, has_map: bool) -> SpotterConfig:
@@ -146,12 +149,15 @@ def build_tile(
     matcher: Matcher | None = None,
     mask_options: dict[str, Any] | None = None,
     lift_options: dict[str, Any] | None = None,
+    defer_global: bool = False,
 ) -> TileBuildResult:
     """Build one tile from its viewpoints; `source` is {osm_sha256, osm_date, imagery} for the catalog.
 
     `extractor`/`matcher` default to the configured backends; `mask_options`/`lift_options` reach backends
     that take user inputs (langsam checkpoint/model, depthmap folder/model) and default to the configuration's
-    (langsam model folders, depthmap lift.depth_model / lift.depth_folder).
+    (langsam model folders, depthmap lift.depth_model / lift.depth_folder). `defer_global` (vlad only, `codebook`
+    None) builds everything but the global descriptors, which need the region's codebook: the result keeps their
+    input in `pending_global` for `describe_tile`, so a build extracts tiles while its codebook trains.
     """
     key = TileKey.parse(tile_id)
     run = effective_config(cfg, map is not None)
@@ -160,7 +166,9 @@ def build_tile(
     extractor = extractor or default_extractor(run)
     matcher = matcher or default_matcher(run)
     options = config_mask_options(run) if mask_options is None else mask_options
-    describer = global_describer(run, codebook)
+    if defer_global and (run.global_desc.backend != "vlad" or codebook is not None):
+        raise InputError("defer_global is for a vlad tile whose codebook is not trained yet (codebook None)")
+    describer = None if defer_global else global_describer(run, codebook)
     clock = _Clock()
     counts = dict.fromkeys(("requested", "fetched", "failed", "extracted", "lifted", "facade", "consistent"), 0)
     counts["requested"] = len(viewpoints)
@@ -231,7 +239,11 @@ def build_tile(
     counts["consistent"] = sum(int(k.sum()) for k in keeps)
     t = clock.add("filter", t)
 
-    glob = [describer.describe(v.crop.image, f) for v, f in zip(views, to_describe, strict=True)]
+    if describer is None:
+        glob: list[np.ndarray] = []
+        pending = [f.descriptors for f in to_describe]
+    else:
+        glob, pending = [describer.describe(v.crop.image, f) for v, f in zip(views, to_describe, strict=True)], None
     clock.add("global", t)
     tile = _assemble(key, views, lifted, keeps, glob, graph, run)
     tile.attrs = {
@@ -252,7 +264,24 @@ def build_tile(
         "failures": [{"viewpoint": f.viewpoint_id, "reason": f.reason, "detail": f.detail} for f in failures],
         **({"map_registration": registration.to_dict()} if registration is not None else {}),
     }
-    return TileBuildResult(tile, failures, counts, clock.seconds, clock.cpu)
+    return TileBuildResult(tile, failures, counts, clock.seconds, clock.cpu, pending)
+
+
+def describe_tile(result: TileBuildResult, codebook: VladCodebook) -> TileBuildResult:
+    """Complete a tile built with `defer_global`: its VLAD global descriptors from the region's `codebook`, the
+    same vectors `build_tile` computes with the codebook at hand; the time goes to the `global` stage."""
+    if result.pending_global is None:
+        raise InputError(f"tile {result.tile.tile_id} has its global descriptors already")
+    t, cpu = time.perf_counter(), time.process_time()
+    glob = [codebook.describe(d) for d in result.pending_global]
+    tile = replace(
+        result.tile,
+        global_desc=np.array(glob, dtype=np.float16).reshape(len(glob), codebook.dim),
+        attrs={**result.tile.attrs, "codebook_id": codebook.id},
+    )
+    timings = {**result.timings, "global": result.timings.get("global", 0.0) + time.perf_counter() - t}
+    cpu_s = {**result.cpu, "global": result.cpu.get("global", 0.0) + time.process_time() - cpu}
+    return replace(result, tile=tile, timings=timings, cpu=cpu_s, pending_global=None)
 
 
 def building_shifts(registration: MapOffset, map_data: MapData) -> np.ndarray:

@@ -85,6 +85,21 @@ def test_build_region_on_two_local_workers(built):
     t = summary["throughput"]  # the build's use of its workers, from the tasks' own clocks
     assert t["workers"] == 2 and t["viewpoints"] == summary["viewpoints"] and t["codebook_s"] > 0
     assert 0 < t["busy_share"] <= 1 and t["orchestration_share"] == pytest.approx(1 - t["busy_share"], abs=1e-3)
+    idle = t["idle_lead_in_s"] + t["idle_between_s"] + t["idle_tail_s"] + t["idle_unused_s"]
+    assert idle == pytest.approx(2 * t["flow_s"] * t["orchestration_share"], abs=0.01)  # the idle time, all placed
+    assert t["startup_s"] > 0 and t["viewpoints_per_s_run"] < t["viewpoints_per_s"]
+    # the codebook trained while the other worker extracted tiles, the tiles longest first
+    timeline = summary["timeline"]
+    (codebook,) = [i for i in timeline if i["task"] == "codebook"]
+    tiles = [i for i in timeline if i["task"] == "tile"]
+    assert len(tiles) == 2 * len(summary["built"])  # each tile's extract and finish
+    assert {i["worker"] for i in timeline} == {i["worker"] for i in tiles} and len({i["worker"] for i in tiles}) == 2
+    assert min(i["started_at"] for i in tiles) < codebook["ended_at"] and t["codebook_alone_s"] < t["codebook_s"]
+    for b in summary["built"]:  # its extract, then its finish, which waited for the codebook
+        extract, finish = sorted((i for i in tiles if i["tile_id"] == b["tile_id"]), key=lambda i: i["started_at"])
+        assert extract["ended_at"] <= finish["started_at"] and finish["started_at"] >= codebook["ended_at"]
+    sizes = {b["tile_id"]: b["viewpoints"] for b in summary["built"]}
+    assert sizes[min(tiles, key=lambda i: i["started_at"])["tile_id"]] == max(sizes.values())
     stages = t["stage_cpu_s_per_viewpoint"]
     assert {"setup", "fetch", "extract", "lift", "filter", "write", "other"} <= set(stages) and stages["fetch"] > 0
     assert t["cpu_s_per_viewpoint"] == pytest.approx(sum(stages.values()), rel=1e-2)
@@ -370,9 +385,10 @@ def test_empty_region_fails_before_any_server_starts(tmp_path, run_cli):
 def test_tile_retries_only_transient_errors():
     from prefect.states import Failed
 
-    from spotter.tasks.build import build_tile_task, retry_transient
+    from spotter.tasks.build import build_tile_task, extract_tile_task, finish_tile_task, retry_transient
 
-    assert build_tile_task.retries == 2 and build_tile_task.retry_condition_fn is retry_transient
+    for tile_task in (build_tile_task, extract_tile_task, finish_tile_task):
+        assert tile_task.retries == 2 and tile_task.retry_condition_fn is retry_transient
     assert retry_transient(None, None, Failed(data=OSError("connection reset")))
     assert retry_transient(None, None, Failed(data=TimeoutError()))
     assert not retry_transient(None, None, Failed(data=InputError("bad region")))

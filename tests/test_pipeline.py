@@ -425,3 +425,31 @@ def test_multiview_check_equals_the_check_that_casts_every_points_ray(scene, xfe
         else:
             np.testing.assert_array_equal(got.visible, want.visible)
     assert 0 < want.visible.sum() and want.keep.sum() < got.keep.size - 40  # the support check dropped points
+
+
+def test_a_tile_built_before_its_codebook_equals_the_tile_built_with_it(scene, xfeat):
+    """`defer_global` then `describe_tile` (a build extracting while its codebook trains) gives the same tile."""
+    from spotter.errors import InputError
+    from spotter.pipeline import describe_tile
+
+    city, _, centre, along, side, _ = scene
+    provider = RenderProvider(city)
+    vps = viewpoints_along(centre, along, side, [-4.0, 0.0, 4.0])
+    cfg = SpotterConfig().override({"global_desc": {"clusters": 8, "pca_dim": 0}})
+    codebook = train_codebook([provider.fetch(v) for v in vps[:2]], cfg, extractor=xfeat)
+    tid = tile_id(city.map.epsg, centre[0], centre[1], 250.0)
+    graph = TileGraph(np.array(["a"]), np.array([centre]), np.zeros((0, 2), np.int32), np.zeros(0, np.float32))
+    source = {"osm_sha256": city.map.source.sha256, "osm_date": "", "imagery": "sim"}
+    whole = build_tile(tid, vps, provider, city.map, cfg, codebook, graph, source, extractor=xfeat)
+    early = build_tile(tid, vps, provider, city.map, cfg, None, graph, source, extractor=xfeat, defer_global=True)
+    assert whole.pending_global is None and len(early.pending_global) == 3
+    assert early.tile.global_desc.shape == (3, 0) and early.tile.attrs["codebook_id"] == ""
+    late = describe_tile(early, codebook)
+    assert late.pending_global is None and late.tile.attrs["codebook_id"] == codebook.id
+    for name in ("global_desc", "kp_offsets", "kp_xy", "kp_desc", "kp_xyz", "kp_conf"):
+        np.testing.assert_array_equal(getattr(late.tile, name), getattr(whole.tile, name), err_msg=name)
+    assert set(late.cpu) == set(whole.cpu) and late.counts == whole.counts
+    with pytest.raises(InputError, match="already"):
+        describe_tile(late, codebook)
+    with pytest.raises(InputError, match="defer_global"):
+        build_tile(tid, vps, provider, city.map, cfg, codebook, graph, source, extractor=xfeat, defer_global=True)

@@ -207,7 +207,8 @@ def test_disk_filling_up_mid_build_then_resume(tmp_path, monkeypatch):
     from spotter.flows.run import run_build
 
     # no task retries here (they would only wait on a disk that stays full): the test is about what is left
-    monkeypatch.setattr(build_region, "build_tile_task", build_region.build_tile_task.with_options(retries=0))
+    for name in ("build_tile_task", "extract_tile_task", "finish_tile_task"):
+        monkeypatch.setattr(build_region, name, getattr(build_region, name).with_options(retries=0))
     mnt = tmp_path / "small"
     if not _mount_tmpfs(mnt, 400):  # the whole build needs ~1.2 MB: a few tiles fit
         pytest.skip("needs root and tmpfs mounts to make a small filesystem")
