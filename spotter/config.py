@@ -191,6 +191,11 @@ class LocalizerConfig:
     # (spotter.localize.run.PrefetchingExtractor; the features are the same either way). On: faster end to end in 3
     # of 4 interleaved pairs on 2 shared cores, load 7-16 (docs/bench/localize-runtime.json)
     prefetch_features: bool = True
+    # not in the paper: threads that verify a frame's candidates side by side (0: one per core this process may use,
+    # spotter.vision.features.runtime.torch_threads; 1: one after the other). The verified list is the serial one
+    # (results are taken in similarity order and the early stop is applied per batch as before); a run with a
+    # FrameMemo verifies serially
+    match_threads: int = 0
     # not numbered in the paper: verification threshold, what counts as "strongly matched" for the early
     # stop, the neighbour-agreement boost per agreeing candidate, RANSAC confidences, a cold-start pool size
     homography_reproj_px: float = 8.0

@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,6 +47,7 @@ from spotter.localize.tilestore import TileStore, ViewIndex
 from spotter.localize.track import TrackState
 from spotter.tiles.schema import TileData
 from spotter.vision.features.base import Features, LocalFeatureExtractor, Matcher
+from spotter.vision.features.runtime import torch_threads
 from spotter.vision.globaldesc.base import GlobalDescriptor
 
 __all__ = ["MODES", "STAGES", "STATUSES", "FrameInput", "FrameResult", "Localizer", "fuse_gaussians"]
@@ -61,6 +64,15 @@ STATUSES = (
     "time_backwards",
 )
 STAGES = ("features", "retrieval", "matching", "pose", "filter")
+
+
+class _MatchPool(ThreadPoolExecutor):
+    """The threads that verify a frame's candidates side by side (numpy's products and OpenCV's RANSAC release the
+    GIL; the similarity buffer is per thread, spotter.vision.matching)."""
+
+    def __init__(self, threads: int) -> None:
+        super().__init__(threads, thread_name_prefix="spotter-match")
+        self.threads = threads
 
 
 @dataclass
@@ -93,6 +105,8 @@ class Localizer:
     ) -> None:
         if mode not in MODES:
             raise InputError(f"mode must be one of {', '.join(MODES)}, got '{mode}'")
+        if cfg.match_threads < 0:
+            raise InputError(f"localizer.match_threads must be 0 (one per core) or more, got {cfg.match_threads}")
         self.store, self.extractor, self.matcher, self.describer = store, extractor, matcher, describer
         self.K, self.cfg, self.mode, self.max_keypoints = intrinsics, cfg, mode, max_keypoints
         self.policy = policy_for(mode, cfg)
@@ -101,6 +115,7 @@ class Localizer:
         self._graph: tuple[tuple[str, ...], StreetGraph, np.ndarray] | None = None
         self.memo = memo  # earlier runs' work on the same frames (spotter.localize.memo), None computes everything
         self.frame = ""  # the frame being processed: the memo's key
+        self._pool: _MatchPool | bool | None = None  # verification threads, made on first use (False: serial)
 
     @property
     def kf(self) -> KalmanFilter2D | None:
@@ -228,21 +243,50 @@ class Localizer:
         ms["pose"] = _ms(tic)
         return _Attempt("localized" if pnp else "too_few_inliers", pnp, len(verified))
 
-    def _match(self, index: ViewIndex, feats: Features, rows: np.ndarray, sims: np.ndarray) -> list:
+    def _match(self, index: ViewIndex, feats: Features, rows: np.ndarray, sims: np.ndarray) -> list[verify.Verified]:
+        """Verify the candidates in similarity order, in batches of `batch_size`, until a batch ends with
+        `early_stop_candidates` strong ones; with `match_threads` > 1 the candidates run on a thread pool, up to one
+        per thread at a time, and the results are taken in order, so the list equals the serial one."""
         cfg = self.cfg
         qsize = (self.K.width, self.K.height)
-        out = []
-        strong = 0
-        for start in range(0, len(rows), cfg.batch_size):
-            batch = slice(start, start + cfg.batch_size)
-            for row, sim in zip(rows[batch], sims[batch], strict=True):
-                tile, v = index.tiles[index.tile[row]], int(index.local[row])
-                res = self._verify(tile, v, feats, qsize, int(row), float(sim))
-                out.append(res)
-                strong += res.inliers >= cfg.early_stop_inliers
-            if strong >= cfg.early_stop_candidates:
+
+        def run(i: int) -> verify.Verified:
+            row = int(rows[i])
+            tile, v = index.tiles[index.tile[row]], int(index.local[row])
+            return self._verify(tile, v, feats, qsize, row, float(sims[i]))
+
+        pool = self._match_pool() if self.memo is None and len(rows) > 1 else None
+        pending: deque[Future[verify.Verified]] = deque()
+        out: list[verify.Verified] = []
+        strong, submitted = 0, 0
+        while len(out) < len(rows):
+            if pool is None:
+                res = run(len(out))
+            else:
+                batch_end = (len(out) // cfg.batch_size + 1) * cfg.batch_size
+                # keep every thread busy, past the batch's end only while the early stop there is still undecided
+                while (
+                    submitted < len(rows)
+                    and len(pending) < pool.threads
+                    and (submitted < batch_end or strong < cfg.early_stop_candidates)
+                ):
+                    pending.append(pool.submit(run, submitted))
+                    submitted += 1
+                res = pending.popleft().result()
+            out.append(res)
+            strong += res.inliers >= cfg.early_stop_inliers
+            if len(out) % cfg.batch_size == 0 and strong >= cfg.early_stop_candidates:
                 break
+        for job in pending:  # begun beyond the stop: not used (one still running finishes on its own)
+            job.cancel()
         return out
+
+    def _match_pool(self) -> _MatchPool | None:
+        """The verification threads (`match_threads`; 0: one per core this process may use), None for serial."""
+        if self._pool is None:
+            threads = self.cfg.match_threads or torch_threads()
+            self._pool = _MatchPool(threads) if threads > 1 else False
+        return self._pool or None
 
     def _verify(
         self, tile: TileData, v: int, feats: Features, qsize: tuple[int, int], row: int, sim: float
