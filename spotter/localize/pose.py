@@ -39,8 +39,44 @@ def unique_correspondences(query_idx: np.ndarray, xyz: np.ndarray, conf: np.ndar
     return q[first], x[first]
 
 
+# cv2.solvePnPRansac draws 5 correspondences per hypothesis (EPnP on the sample; `flags` solves the final refit)
+PNP_SAMPLE = 5
+
+
+def ransac_iterations(confidence: float, inlier_ratio: float, sample: int, max_iters: int) -> int:
+    """Iterations after which RANSAC has drawn an all-inlier sample of a model with this inlier ratio with
+    probability `confidence`, at most `max_iters`: OpenCV's RANSACUpdateNumIters, rounded up instead of to nearest."""
+    good = inlier_ratio**sample
+    if good <= 0.0:
+        return max_iters
+    if good >= 1.0:
+        return 1
+    need = math.log(max(1.0 - confidence, 1e-300)) / math.log(1.0 - good)
+    return max(1, min(max_iters, math.ceil(need)))
+
+
+def pnp_iterations(cfg: LocalizerConfig, n: int) -> int:
+    """The RANSAC iterations solve_pnp allows n correspondences: `pnp_iterations`, or twice the iterations after
+    which a pose with the `min_pnp_inliers` it needs is sampled from inliers only with probability `pnp_confidence`,
+    where that is fewer.
+
+    OpenCV's PnP RANSAC lowers its count as it finds better poses, and a pose with k ≥ min_pnp_inliers inliers
+    lowers it below this bound; its sampler is seeded the same on every call, so the run is the same, iteration for
+    iteration, unless no such pose turned up within the bound: then no pose is accepted where the full count might
+    still have found one. Twice, because an all-inlier sample of near-coplanar facade points does not always give a
+    pose that every inlier agrees with: on the demo sequence's 308 PnP calls (both modes) the single bound changed
+    one (24 correspondences, a 20-inlier pose found later), twice changed none. A third of those calls had about 23
+    correspondences, too few inliers, and ran all 1000 iterations (12 ms); with 23 and 20 needed the bound is 22.
+    """
+    single = ransac_iterations(
+        cfg.pnp_confidence, min(1.0, cfg.min_pnp_inliers / max(n, 1)), PNP_SAMPLE, cfg.pnp_iterations
+    )
+    return min(cfg.pnp_iterations, 2 * single)
+
+
 def solve_pnp(cfg: LocalizerConfig, intrinsics: Intrinsics, pixels: np.ndarray, xyz: np.ndarray) -> PnpResult | None:
-    """cv2.solvePnPRansac with SOLVEPNP_SQPNP; None when too few inliers or an implausible camera."""
+    """cv2.solvePnPRansac with SOLVEPNP_SQPNP (iterations: `pnp_iterations`); None when too few inliers or an
+    implausible camera."""
     n = len(pixels)
     if n < max(cfg.min_pnp_inliers, 6):
         return None
@@ -54,7 +90,7 @@ def solve_pnp(cfg: LocalizerConfig, intrinsics: Intrinsics, pixels: np.ndarray, 
         img,
         intrinsics.K,
         None,
-        iterationsCount=cfg.pnp_iterations,
+        iterationsCount=pnp_iterations(cfg, n),
         reprojectionError=cfg.pnp_reproj_px,
         confidence=cfg.pnp_confidence,
         flags=cv2.SOLVEPNP_SQPNP,
