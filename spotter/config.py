@@ -194,8 +194,9 @@ class LocalizerConfig:
     # not in the paper: threads that verify a frame's candidates side by side (0: one per core this process may use,
     # spotter.vision.features.runtime.torch_threads; 1: one after the other). The verified list is the serial one
     # (results are taken in similarity order and the early stop is applied per batch as before); a run with a
-    # FrameMemo verifies serially
-    match_threads: int = 0
+    # FrameMemo verifies serially. 1 by default: on 2 cores shared with other builds (load 5-9) 0 was faster end to
+    # end in 1 of 4 interleaved pairs (docs/bench/localize-match-threads.json); it can only gain on an idle core
+    match_threads: int = 1
     # not numbered in the paper: verification threshold, what counts as "strongly matched" for the early
     # stop, the neighbour-agreement boost per agreeing candidate, RANSAC confidences, a cold-start pool size
     homography_reproj_px: float = 8.0
