@@ -113,10 +113,6 @@ def build_region(
     mapdata = load_map(region, cfg)
     groups = region_viewpoints(region, cfg, cat.root / "cache" / "imagery")
     codebook_id, codebooks = current_codebook(cat, region, cfg)
-    training = None
-    if codebook_id is None:
-        with dask.annotate(priority=CODEBOOK_PRIORITY):
-            training = submit_codebook(cat, region, cfg, groups)
     existing = {r.tile_id: r for r in cat.records()}
     if only_tiles is not None:
         todo = [t for t in sorted(only_tiles) if t in groups]
@@ -131,17 +127,22 @@ def build_region(
     progress = BuildProgress(region=region.name, tiles_total=len(todo), tiles_skipped=len(groups) - len(todo))
     report(progress)
     logger.info("%s: %d tiles to build, %d current", region.name, len(todo), progress.tiles_skipped)
-    args = (region.to_dict(), cat.location)
+    args, config_params = (region.to_dict(), cat.location), cfg.to_dict()
+    params = {t: viewpoints_to_params(groups[t]) for t in todo}
+    training = None
+    if codebook_id is None:  # submitted right before the tiles, so that no worker waits long for a first task
+        with dask.annotate(priority=CODEBOOK_PRIORITY):
+            training = submit_codebook(cat, region, cfg, groups)
     extracts: dict[str, PrefectFuture] = {}  # tile -> its extract task, while a codebook trains
     futures = []
     for rank, t in enumerate(todo):
-        vps = viewpoints_to_params(groups[t])
+        vps = params[t]
         with dask.annotate(priority=-rank):  # Dask starts the tasks it has in this order
             if training is None:
-                futures.append(build_tile_task.submit(t, vps, *args, cfg.to_dict(), codebook_id))
+                futures.append(build_tile_task.submit(t, vps, *args, config_params, codebook_id))
                 continue
-            extracts[t] = extract_tile_task.submit(t, vps, *args, cfg.to_dict(), None)  # while the codebook trains
-        with dask.annotate(priority=FINISH_PRIORITY):  # a finish runs before new extracts: extracted tiles wait little
+            extracts[t] = extract_tile_task.submit(t, vps, *args, config_params, None)  # while the codebook trains
+        with dask.annotate(priority=FINISH_PRIORITY):  # its worker runs it next: the extracted tile waits little
             futures.append(finish_tile_task.submit(t, extracts[t], *args, training))
     timeline: list[dict[str, Any]] = []  # the tasks' intervals on the workers
     if training is not None:

@@ -31,10 +31,6 @@ CLUSTER_CLOSE_TIMEOUT_S = 60.0  # how long local workers get to exit on their ow
 WORKER_START_TIMEOUT_S = 300.0  # a local worker that has not reached the scheduler by then fails the start
 CATALOG_ENV = "SPOTTER_CATALOG"  # the catalog folder a deployment run uses when no catalog_dir is given
 REFRESH_LOCK = ".refresh.lock"  # in the catalog folder: held by the one refresh running on it
-# The local scheduler sends a worker its next task only when the worker is free (Dask's default, 1.1, sends a
-# single-threaded worker a second one ahead): a tile's finish task, ready once its extract is done, then runs next
-# on the worker holding the extracted tile instead of waiting behind the extract the worker had already been sent.
-WORKER_SATURATION = 1.0
 
 
 def catalog_from_env(catalog_dir: str | None) -> str:
@@ -226,7 +222,6 @@ def _dask_temporary_directory(folder: Path) -> Iterator[None]:
 
 
 def _cluster(workers: int, address: str | None, scratch: Path) -> Iterator[DaskCluster]:
-    import dask
     from dask.distributed import Client, LocalCluster
 
     if address:
@@ -242,19 +237,18 @@ def _cluster(workers: int, address: str | None, scratch: Path) -> Iterator[DaskC
         raise InputError(f"--workers must be at least 1, got {workers}")
     # Prefect's logging setup re-enables distributed's INFO chatter in this process; the bar owns the terminal.
     logging.getLogger("distributed").setLevel(logging.WARNING)
-    with dask.config.set({"distributed.scheduler.worker-saturation": WORKER_SATURATION}):  # read as it starts
-        cluster = LocalCluster(
-            n_workers=workers,
-            threads_per_worker=1,
-            processes=True,
-            host="127.0.0.1",
-            dashboard_address="127.0.0.1:0",
-            local_directory=str(scratch),
-            silence_logs=logging.WARNING,
-            death_timeout=WORKER_START_TIMEOUT_S,  # a worker process that cannot reach the scheduler gives up
-            # each worker's torch gets its share of the cores: N processes x all cores thrash on a small machine
-            env={"SPOTTER_TORCH_THREADS": os.environ.get("SPOTTER_TORCH_THREADS", str(max(1, _cores() // workers)))},
-        )
+    cluster = LocalCluster(
+        n_workers=workers,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address="127.0.0.1:0",
+        local_directory=str(scratch),
+        silence_logs=logging.WARNING,
+        death_timeout=WORKER_START_TIMEOUT_S,  # a worker process that cannot reach the scheduler gives up
+        # each worker's torch gets its share of the cores: N processes x all cores thrash on a small machine
+        env={"SPOTTER_TORCH_THREADS": os.environ.get("SPOTTER_TORCH_THREADS", str(max(1, _cores() // workers)))},
+    )
     try:
         yield DaskCluster(cluster.scheduler_address, cluster.dashboard_link, workers)
     finally:
