@@ -22,7 +22,9 @@ class BuildThroughput:
     task start-up), `idle_between_s` (between two tasks of a worker: per-task overhead, and waits for work such as
     a codebook still training) and `idle_tail_s` (from each worker's last task to the flow's end: the other
     workers' last tiles, publishing the last tile); a worker process that ran no task is idle all the flow long
-    (`idle_unused_s`). codebook_alone_s: the wall time in which the codebook trained and no tile task ran.
+    (`idle_unused_s`). Workers are told apart by process: after a lost worker its restarted process counts as one
+    more, so the split (not busy_share) overstates the idle time of such a build. codebook_alone_s: the wall time
+    in which the codebook trained and no tile task ran.
     cpu_share: the tasks' CPU time (all threads of the worker during the task) over workers x the flow's wall
     time. cpu_s_per_viewpoint: the tile tasks' CPU seconds per viewpoint (the codebook's are `codebook_cpu_s`).
     startup_s: the time before the flow (the Prefect server and the Dask cluster starting), outside these shares;
