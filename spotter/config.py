@@ -55,6 +55,8 @@ class FeatureConfig:
     backend: str = "xfeat"
     matcher: str = "mnn"
     db_max_keypoints: int = 2048
+    # the best-scored keypoints a viewpoint stores after lifting and filtering (0: every one that passes)
+    db_stored_keypoints: int = 0
     query_max_keypoints: int = 1024
     mnn_min_cosine: float = 0.82
     descriptor_dtype: str = "int8"

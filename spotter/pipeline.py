@@ -301,6 +301,16 @@ def focal_attrs(views: Sequence[LiftView]) -> dict[str, float]:
     return {"focal_px": round(float(np.median([v.crop.camera.K.fx for v in views])), 3)}
 
 
+def best_kept(keep: np.ndarray, limit: int) -> np.ndarray:
+    """The keypoint mask `keep` (over a viewpoint's keypoints, best scored first) with only its first `limit` True
+    left (`features.db_stored_keypoints`; limit 0 keeps every one)."""
+    if limit <= 0:
+        return keep
+    out = np.asarray(keep, bool).copy()
+    out[np.flatnonzero(out)[limit:]] = False
+    return out
+
+
 def _assemble(
     key: TileKey,
     views: Sequence[LiftView],
@@ -316,6 +326,7 @@ def _assemble(
     vp = {name: [] for name in VIEWPOINT_FIELDS}
     xy, desc, xyz, conf, offsets = [], [], [], [], [0]
     for v, lf, keep in zip(views, lifted, keeps, strict=True):
+        keep = best_kept(keep, cfg.features.db_stored_keypoints)
         crop = v.crop
         c = crop.camera.pose.C
         row = {
