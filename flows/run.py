@@ -21,7 +21,7 @@ from spotter.errors import InputError
 from spotter.flows.build_region import build_region, task_runner
 from spotter.flows.progress import BuildProgress, progress_listener
 from spotter.flows.refresh import refresh_stale
-from spotter.flows.runtime import build_services, catalog_from_env, dask_cluster, refresh_lock, scratch_dir
+from spotter.flows.runtime import catalog_from_env, dask_cluster, prefect_api, refresh_lock, scratch_dir
 from spotter.flows.throughput import build_throughput
 from spotter.region import RegionSpec, load_map, make_region_provider, resolve_config
 
@@ -42,7 +42,7 @@ def run_build(
     cat = Catalog.create(catalog_dir)
     make_region_provider(spec, cfg, cat.root / "cache" / "imagery")
     start = time.perf_counter()
-    with build_services(workers, dask_address, scratch_dir(cat.root)) as (api, cluster):
+    with prefect_api() as api, dask_cluster(workers, dask_address, scratch_dir(cat.root)) as cluster:
         if on_start:
             on_start(api.ui_url, cluster.dashboard)
         with progress_listener(on_progress or (lambda p: None)):
@@ -122,7 +122,7 @@ def run_refresh(
         stale = find_stale_tiles(cat.location, max_age_days, config, newer_imagery, profile)
     if not stale:
         return {"stale": {}, "builds": []}
-    with build_services(workers, dask_address, scratch_dir(cat.root)) as (api, cluster):
+    with prefect_api() as api, dask_cluster(workers, dask_address, scratch_dir(cat.root)) as cluster:
         if on_start:
             on_start(api.ui_url, cluster.dashboard)
         with progress_listener(on_progress or (lambda p: None)):

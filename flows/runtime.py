@@ -19,7 +19,7 @@ import tempfile
 import time
 import urllib.request
 from collections.abc import Iterator
-from contextlib import AbstractContextManager, contextmanager, nullcontext
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -108,18 +108,12 @@ class PrefectApi:
 
 
 @contextmanager
-def prefect_api(home: Path | None = None, alongside: AbstractContextManager[Any] | None = None) -> Iterator[PrefectApi]:
-    """Use the configured PREFECT_API_URL, or run one embedded server for the duration of the block.
-
-    `alongside` (the build's Dask cluster) is entered as soon as the embedded server's process is launched, with
-    PREFECT_API_URL already exported for local worker processes to inherit, so the workers start while the server
-    boots; it is exited at the end of the block, before the server stops.
-    """
+def prefect_api(home: Path | None = None) -> Iterator[PrefectApi]:
+    """Use the configured PREFECT_API_URL, or run one embedded server for the duration of the block."""
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     configured = os.environ.get("PREFECT_API_URL")
     if configured:
-        with alongside or nullcontext():
-            yield PrefectApi(configured, configured.removesuffix("/api"), embedded=False)
+        yield PrefectApi(configured, configured.removesuffix("/api"), embedded=False)
         return
     home = Path(home or tempfile.mkdtemp(prefix="spotter-prefect-"))
     home.mkdir(parents=True, exist_ok=True)
@@ -130,19 +124,18 @@ def prefect_api(home: Path | None = None, alongside: AbstractContextManager[Any]
     cmd = [sys.executable, "-m", "prefect", "server", "start", "--host", "127.0.0.1", "--port", str(port)]
     proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
     try:
+        deadline = time.monotonic() + SERVER_START_TIMEOUT_S
+        while not _healthy(api_url):
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"embedded Prefect server did not start; see {home / 'server.log'}")
+            time.sleep(0.3)
+        from prefect.settings import PREFECT_API_URL, temporary_settings
+
         os.environ["PREFECT_API_URL"] = api_url  # inherited by local Dask worker processes
         try:
-            with alongside or nullcontext():
-                deadline = time.monotonic() + SERVER_START_TIMEOUT_S
-                while not _healthy(api_url):
-                    if proc.poll() is not None or time.monotonic() > deadline:
-                        raise RuntimeError(f"embedded Prefect server did not start; see {home / 'server.log'}")
-                    time.sleep(0.3)
-                from prefect.settings import PREFECT_API_URL, temporary_settings
-
-                with temporary_settings({PREFECT_API_URL: api_url}):
-                    yield PrefectApi(api_url, f"http://127.0.0.1:{port}", embedded=True)
-                    _flush_prefect_logs()
+            with temporary_settings({PREFECT_API_URL: api_url}):
+                yield PrefectApi(api_url, f"http://127.0.0.1:{port}", embedded=True)
+                _flush_prefect_logs()
         finally:
             os.environ.pop("PREFECT_API_URL", None)
     finally:
@@ -153,22 +146,6 @@ def prefect_api(home: Path | None = None, alongside: AbstractContextManager[Any]
             proc.kill()
             proc.wait()
         log.close()
-
-
-@contextmanager
-def build_services(workers: int, address: str | None, scratch: Path) -> Iterator[tuple[PrefectApi, DaskCluster]]:
-    """A build's Prefect API and Dask cluster (`prefect_api`, `dask_cluster`), the local workers starting while an
-    embedded Prefect server boots."""
-    started: list[DaskCluster] = []
-
-    @contextmanager
-    def cluster() -> Iterator[None]:
-        with dask_cluster(workers, address, scratch) as c:
-            started.append(c)
-            yield
-
-    with prefect_api(alongside=cluster()) as api:
-        yield api, started[0]
 
 
 def _flush_prefect_logs() -> None:

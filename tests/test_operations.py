@@ -134,7 +134,7 @@ def test_refresh_with_nothing_stale_starts_no_server(tmp_path, monkeypatch):
     def no_server(*args, **kwargs):
         raise AssertionError("a server or cluster was started")
 
-    monkeypatch.setattr(run, "build_services", no_server)
+    monkeypatch.setattr(run, "prefect_api", no_server)
     monkeypatch.setattr(run, "dask_cluster", no_server)
     Catalog.create(tmp_path / "cat")
     assert run.run_refresh(tmp_path / "cat", max_age_days=0) == {"stale": {}, "builds": []}
