@@ -22,7 +22,7 @@ def _stub_localizer(cfg: LocalizerConfig, inliers: list[int]) -> tuple[Localizer
     """A Localizer whose verification of row r returns `inliers[r]` inliers (after a short sleep, so threads
     overlap) and records (row, thread name)."""
     loc = Localizer.__new__(Localizer)
-    loc.cfg, loc.K, loc.memo, loc._pool = cfg, K, None, None
+    loc.cfg, loc.K, loc.memo = cfg, K, None
     calls: list[tuple[int, str]] = []
 
     def fake_verify(tile, v, feats, qsize, row, sim):
@@ -42,8 +42,6 @@ def _match(cfg: LocalizerConfig, inliers: list[int]) -> tuple[list[tuple[int, in
     index = SimpleNamespace(tiles=[None], tile=np.zeros(n, np.int64), local=np.arange(n))
     rows = np.arange(n, dtype=np.int64)
     out = loc._match(index, None, rows, np.linspace(1.0, 0.5, n).astype(np.float32))
-    if loc._pool:
-        loc._pool.shutdown(wait=True)
     return [(v.row, v.inliers) for v in out], calls
 
 

@@ -24,6 +24,7 @@ policy (spotter.localize.policies), and everything that changes from frame to fr
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -66,13 +67,12 @@ STATUSES = (
 STAGES = ("features", "retrieval", "matching", "pose", "filter")
 
 
-class _MatchPool(ThreadPoolExecutor):
-    """The threads that verify a frame's candidates side by side (numpy's products and OpenCV's RANSAC release the
-    GIL; the similarity buffer is per thread, spotter.vision.matching)."""
-
-    def __init__(self, threads: int) -> None:
-        super().__init__(threads, thread_name_prefix="spotter-match")
-        self.threads = threads
+@functools.cache
+def match_pool(threads: int) -> ThreadPoolExecutor:
+    """The process's threads that verify a frame's candidates side by side, one pool per thread count shared by
+    every Localizer, so localizers made one after another leave no threads behind (numpy's products and OpenCV's
+    RANSAC release the GIL; the similarity buffer is per thread, spotter.vision.matching)."""
+    return ThreadPoolExecutor(threads, thread_name_prefix="spotter-match")
 
 
 @dataclass
@@ -115,7 +115,6 @@ class Localizer:
         self._graph: tuple[tuple[str, ...], StreetGraph, np.ndarray] | None = None
         self.memo = memo  # earlier runs' work on the same frames (spotter.localize.memo), None computes everything
         self.frame = ""  # the frame being processed: the memo's key
-        self._pool: _MatchPool | bool | None = None  # verification threads, made on first use (False: serial)
 
     @property
     def kf(self) -> KalmanFilter2D | None:
@@ -255,7 +254,8 @@ class Localizer:
             tile, v = index.tiles[index.tile[row]], int(index.local[row])
             return self._verify(tile, v, feats, qsize, row, float(sims[i]))
 
-        pool = self._match_pool() if self.memo is None and len(rows) > 1 else None
+        threads = self.cfg.match_threads or torch_threads()
+        pool = match_pool(threads) if threads > 1 and self.memo is None and len(rows) > 1 else None
         pending: deque[Future[verify.Verified]] = deque()
         out: list[verify.Verified] = []
         strong, submitted = 0, 0
@@ -267,7 +267,7 @@ class Localizer:
                 # keep every thread busy, past the batch's end only while the early stop there is still undecided
                 while (
                     submitted < len(rows)
-                    and len(pending) < pool.threads
+                    and len(pending) < threads
                     and (submitted < batch_end or strong < cfg.early_stop_candidates)
                 ):
                     pending.append(pool.submit(run, submitted))
@@ -280,13 +280,6 @@ class Localizer:
         for job in pending:  # begun beyond the stop: not used (one still running finishes on its own)
             job.cancel()
         return out
-
-    def _match_pool(self) -> _MatchPool | None:
-        """The verification threads (`match_threads`; 0: one per core this process may use), None for serial."""
-        if self._pool is None:
-            threads = self.cfg.match_threads or torch_threads()
-            self._pool = _MatchPool(threads) if threads > 1 else False
-        return self._pool or None
 
     def _verify(
         self, tile: TileData, v: int, feats: Features, qsize: tuple[int, int], row: int, sim: float
