@@ -15,8 +15,9 @@ A change is measured against the code before it with `--baseline DIR` (a checkou
 add DIR <commit>`): every row then runs in a process of its own, the baseline's rows (DIR's spotter, this script)
 interleaved with the current code's, so both share the machine's load; the baseline's rows go to
 `--baseline-out`, with the same reference times. `--prefetch off,on` runs the current code with each
-`localizer.prefetch_features` value, `--match-threads 1,0` with each `localizer.match_threads` value (every
-combination of the two). Each row records the 1-minute load average at its start and ms per frame end to end
+`localizer.prefetch_features` value, `--match-threads 1,0` with each `localizer.match_threads` value,
+`--precision float32,int8` with each `localizer.match_precision` value (every combination). Each row records the
+1-minute load average at its start and ms per frame end to end
 (`ms_end_to_end`, what a user waits: with prefetching the features stage reports only the wait for the background
 extraction, so the engine's sum of stages undercounts).
 """
@@ -87,12 +88,15 @@ def run_mode(
     runtime: str = "auto",
     prefetch: bool | None = None,
     match_threads: int | None = None,
+    match_precision: str | None = None,
 ) -> dict:
     over: dict = {"feature_runtime": runtime}
     if prefetch is not None:
         over["prefetch_features"] = prefetch
     if match_threads is not None:
         over["match_threads"] = match_threads
+    if match_precision is not None:
+        over["match_precision"] = match_precision
     cfg = SpotterConfig().override({"localizer": over})
     load = round(os.getloadavg()[0], 2)
     stamps: list[float] = []
@@ -108,6 +112,7 @@ def run_mode(
         "feature_runtime": runtime,
         "prefetch_features": getattr(cfg.localizer, "prefetch_features", None),
         "match_threads": getattr(cfg.localizer, "match_threads", None),
+        "match_precision": getattr(cfg.localizer, "match_precision", None),
         "code": code_version(),
         "load_avg_1m": load,
         "frames": len(results),
@@ -169,6 +174,7 @@ def _print_row(r: dict, label: str) -> None:
     stages = "  ".join(f"{k} {v:6.1f}" for k, v in r["ms_per_stage"].items())
     pf = {True: " prefetch", False: "", None: ""}[r.get("prefetch_features")]
     pf += f" match_threads {r['match_threads']}" if r.get("match_threads") is not None else ""
+    pf += f" {r['match_precision']}" if r.get("match_precision") is not None else ""
     print(
         f"{label:>8} {r['mode']:>4} {r['feature_runtime']:>5}{pf}: end to end {r['ms_end_to_end']:6.1f} ms, engine"
         f" {r['ms_engine']:6.1f} ms | {stages} | localized {r['localized']}/{r['frames']} | load {r['load_avg_1m']}",
@@ -195,6 +201,11 @@ def main() -> None:
         default="",
         help="comma-separated localizer.match_threads values (0: one per core); default: the config's",
     )
+    ap.add_argument(
+        "--precision",
+        default="",
+        help="comma-separated localizer.match_precision values (float32, int8); default: the config's",
+    )
     ap.add_argument("--rounds", type=int, default=1, help="times each (mode, runtime) runs, interleaved")
     ap.add_argument("--out", type=Path, help="write the raw rows here as JSON (with machine, reference and command)")
     ap.add_argument("--baseline", type=Path, help="a checkout of the code to compare against, run interleaved")
@@ -210,6 +221,7 @@ def main() -> None:
             spec["runtime"],
             spec["prefetch"],
             spec.get("match_threads"),
+            spec.get("match_precision"),
         )
         print(json.dumps(row))
         return
@@ -225,7 +237,8 @@ def main() -> None:
     on_off = {"on": True, "off": False, "true": True, "false": False}
     prefetches = [on_off[v.strip().lower()] for v in args.prefetch.split(",") if v.strip()] or [None]
     threads = [int(v) for v in args.match_threads.split(",") if v.strip()] or [None]
-    variants = [(p, t) for p in prefetches for t in threads]
+    precisions = [v.strip() for v in args.precision.split(",") if v.strip()] or [None]
+    variants = [(p, t, m) for p in prefetches for t in threads for m in precisions]
     current = Path(code_version()["path"])
     rows: list[dict] = []
     base_rows: list[dict] = []
@@ -240,12 +253,12 @@ def main() -> None:
                     base = {**spec, "out": str(args.workdir / f"baseline-{mode}-{runtime}.csv"), "prefetch": None}
                     base_rows.append(run_row_in_process(args.baseline, base))
                     _print_row(base_rows[-1], "baseline")
-                for prefetch, mt in variants:
+                for prefetch, mt, mp in variants:
                     if args.baseline:
                         row_spec = {**spec, "out": str(out), "prefetch": prefetch, "match_threads": mt}
-                        rows.append(run_row_in_process(current, row_spec))
+                        rows.append(run_row_in_process(current, {**row_spec, "match_precision": mp}))
                     else:
-                        rows.append(run_mode(catalog, seq, gt, mode, out, runtime, prefetch, mt))
+                        rows.append(run_mode(catalog, seq, gt, mode, out, runtime, prefetch, mt, mp))
                     _print_row(rows[-1], "current")
     payload = {
         "database": str(catalog),

@@ -18,6 +18,7 @@ import yaml
 from spotter.errors import InputError
 from spotter.fileio import sha256_bytes
 from spotter.tiles.geometry import GEOMETRIES
+from spotter.vision.matching import MNN_PRECISIONS
 
 
 @dataclass(frozen=True)
@@ -199,10 +200,15 @@ class LocalizerConfig:
     # FrameMemo verifies serially. 1 by default: on 2 cores shared with other builds (load 5-9) 0 was faster end to
     # end in 1 of 4 interleaved pairs (docs/bench/localize-match-threads.json); it can only gain on an idle core
     match_threads: int = 1
+    # not in the paper: the precision of the mnn matcher's similarity products while localizing, int8 (both sets
+    # quantised, torch's int8 GEMM: spotter.vision.matching.similarity_int8) or float32 (exact); the build matches
+    # in float32. int8 against float32: docs/bench/localize-int8.json
+    match_precision: str = "float32"
     # not numbered in the paper: verification threshold, what counts as "strongly matched" for the early
     # stop, the neighbour-agreement boost per agreeing candidate, RANSAC confidences, a cold-start pool size
     homography_reproj_px: float = 8.0
     homography_confidence: float = 0.999
+    homography_iterations: int = 2000  # at most; fewer where a candidate has few matches (verify.homography_iterations)
     early_stop_inliers: int = 40
     neighbour_boost: float = 0.25
     pnp_confidence: float = 0.999
@@ -369,7 +375,10 @@ def _read_yaml(path: str | Path) -> dict[str, Any]:
 
 
 # keys that take one of a few names, checked when set from a file or a flag
-_CHOICES: dict[str, tuple[str, ...]] = {"features.keypoint_geometry": GEOMETRIES}
+_CHOICES: dict[str, tuple[str, ...]] = {
+    "features.keypoint_geometry": GEOMETRIES,
+    "localizer.match_precision": MNN_PRECISIONS,
+}
 
 
 def _merge(obj: Any, overrides: dict[str, Any], where: str) -> Any:

@@ -58,7 +58,7 @@ def build_localizer(
     backend = str(head.get("feature_backend") or cfg.features.backend)
     fcfg = dataclasses.replace(cfg.features, backend=backend)
     extractor = extractor_from_config(fcfg, runtime=cfg.localizer.feature_runtime)
-    matcher = matcher_from_config(fcfg)
+    matcher = matcher_from_config(fcfg, cfg.localizer.match_precision)
     describer = load_describer(store, cfg)
     gcfg = dataclasses.replace(cfg.global_desc, backend=str(head.get("global_backend") or cfg.global_desc.backend))
     store.require(localizer_weights(fcfg, gcfg), gcfg.backend)
