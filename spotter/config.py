@@ -202,8 +202,9 @@ class LocalizerConfig:
     match_threads: int = 1
     # not in the paper: the precision of the mnn matcher's similarity products while localizing, int8 (both sets
     # quantised, torch's int8 GEMM: spotter.vision.matching.similarity_int8) or float32 (exact); the build matches
-    # in float32. int8 against float32: docs/bench/localize-int8.json
-    match_precision: str = "float32"
+    # in float32. int8 by default: over 16 sequences (1600 frames, Eixample and old town) SpotterGPS R@5 m 85.1 ->
+    # 84.9 %, GPS-free 84.5 -> 86.2 %, matching 38 % / 30 % faster (docs/bench/localize-int8.json)
+    match_precision: str = "int8"
     # not numbered in the paper: verification threshold, what counts as "strongly matched" for the early
     # stop, the neighbour-agreement boost per agreeing candidate, RANSAC confidences, a cold-start pool size
     homography_reproj_px: float = 8.0

@@ -125,7 +125,8 @@ def test_bad_precision_is_refused():
         SpotterConfig().override({"localizer": {"match_precision": "fp16"}})
 
 
-def test_the_localizer_passes_its_precision_to_the_matcher_and_the_build_matches_in_float32():
-    cfg = SpotterConfig().override({"localizer": {"match_precision": "int8"}})
+def test_the_localizer_matches_in_int8_by_default_and_the_build_in_float32():
+    cfg = SpotterConfig()
+    assert cfg.localizer.match_precision == "int8"
     assert matcher_from_config(cfg.features).precision == "float32"
     assert matcher_from_config(cfg.features, cfg.localizer.match_precision).precision == "int8"
