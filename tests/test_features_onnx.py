@@ -1,4 +1,5 @@
-"""XFeat in onnxruntime gives PyTorch's keypoints, scores and descriptors; the runtime setting is checked."""
+"""XFeat and SuperPoint in onnxruntime give PyTorch's keypoints, scores and descriptors; the runtime setting is
+checked."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import re
 import cv2
 import numpy as np
 import pytest
+from checkpoints import superpoint_checkpoint
 from scipy.spatial import cKDTree
 
 from spotter.config import FeatureConfig
@@ -45,6 +47,27 @@ def test_onnx_xfeat_matches_torch_keypoints_scores_and_descriptors(tmp_path, mon
 
 
 @needs_onnx
+@pytest.mark.parametrize("max_keypoints, mask", [(512, False), (1024, True)])
+def test_onnx_superpoint_matches_torch_keypoints_scores_and_descriptors(tmp_path, monkeypatch, max_keypoints, mask):
+    monkeypatch.setenv("SPOTTER_CACHE_DIR", str(tmp_path))
+    cfg = FeatureConfig(backend="superpoint", weights_path=str(superpoint_checkpoint(tmp_path / "sp.pth", seed=3)))
+    img = _image(203, 330)  # not whole 8-px cells: the padded input is 208 x 336
+    m = np.zeros(img.shape[:2], bool)
+    m[:, : img.shape[1] // 2] = True
+    ref = extractor_from_config(cfg, runtime="torch").extract(img, max_keypoints, m if mask else None)
+    out = extractor_from_config(cfg, runtime="onnx").extract(img, max_keypoints, m if mask else None)
+    assert extractor_from_config(cfg, runtime="onnx").runtime == "onnx"
+    assert len(ref) > 100 and abs(len(out) - len(ref)) <= 2
+    dist, idx = cKDTree(ref.keypoints).query(out.keypoints)
+    same = dist < 1e-3
+    assert same.mean() >= 0.99
+    assert np.abs(out.scores[same] - ref.scores[idx[same]]).max() < 1e-4
+    assert np.abs(out.descriptors[same] - ref.descriptors[idx[same]]).max() < 1e-3
+    (cached,) = (tmp_path / "onnx").glob("superpoint-*.onnx")
+    assert re.fullmatch(r"superpoint-[0-9a-f]{16}-1x1x208x336\.onnx", cached.name), cached.name
+
+
+@needs_onnx
 def test_the_exported_network_is_cached_per_weights_and_input_shape(tmp_path, monkeypatch):
     monkeypatch.setenv("SPOTTER_CACHE_DIR", str(tmp_path))
     extractor = extractor_from_config(FeatureConfig(), runtime="onnx")
@@ -59,7 +82,7 @@ def test_the_exported_network_is_cached_per_weights_and_input_shape(tmp_path, mo
 def test_feature_runtime_names_are_checked():
     with pytest.raises(InputError, match="^feature runtime must be one of auto, onnx, torch, got 'tensorrt'$"):
         resolve_runtime("tensorrt")
-    expected = "^feature runtime 'onnx' supports xfeat, not 'sift'$"
+    expected = "^feature runtime 'onnx' supports xfeat, superpoint, not 'sift'$"
     with pytest.raises(InputError, match=expected):
         extractor_from_config(FeatureConfig(backend="sift"), runtime="onnx")
     assert type(extractor_from_config(FeatureConfig(backend="sift"), runtime="auto")).__name__ == "SiftExtractor"

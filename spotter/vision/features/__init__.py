@@ -26,7 +26,7 @@ def get_extractor(name: str, **kwargs: Any) -> LocalFeatureExtractor:
 
 
 # backends whose network can run in onnxruntime (the localizer's `feature_runtime`)
-ONNX_BACKENDS = ("xfeat",)
+ONNX_BACKENDS = ("xfeat", "superpoint")
 
 
 def extractor_from_config(cfg: Any, runtime: str = "torch") -> LocalFeatureExtractor:

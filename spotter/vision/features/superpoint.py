@@ -2,7 +2,8 @@
 
 kornia ships no SuperPoint network and no weights can be had offline, so the standard architecture (MagicLeap's
 SuperPointNet: shared VGG-style encoder, 65-channel detector head, 256-D descriptor head) is written here in torch
-with the original parameter names, so the released `superpoint_v1.pth` state dict loads as is.
+with the original parameter names, so the released `superpoint_v1.pth` state dict loads as is. With runtime "onnx"
+the network runs in onnxruntime (spotter.vision.features.onnxnet); NMS and descriptor sampling stay in torch.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from spotter.errors import InputError
+from spotter.fileio import sha256_file
 from spotter.vision.features.base import Features
 from spotter.vision.features.runtime import cached_model, load_state_dict
 from spotter.vision.features.selection import check_inputs, select
@@ -58,7 +60,7 @@ def superpoint_net() -> Any:
     return SuperPointNet()
 
 
-def _build(weights: Path) -> Any:
+def _build(weights: Path, runtime: str) -> Any:
     from spotter.vision.checkpoints import state_dict_mismatch
 
     net = superpoint_net()
@@ -67,6 +69,10 @@ def _build(weights: Path) -> Any:
     if problem:
         raise InputError(f"{weights} is not a SuperPoint state dict: {problem}")
     net.load_state_dict(state)
+    if runtime == "onnx":
+        from spotter.vision.features.onnxnet import OnnxNet
+
+        return OnnxNet(net.eval(), f"superpoint-{sha256_file(weights)[:16]}", ("logits", "descriptors")).eval()
     return net.eval()
 
 
@@ -82,7 +88,10 @@ class SuperPointExtractor:
         nms_radius: int = 4,
         detection_threshold: float = 0.005,
         remove_borders: int = 4,
+        runtime: str = "torch",
     ) -> None:
+        from spotter.vision.features.onnxnet import resolve_runtime
+
         if not weights_path:
             raise InputError("superpoint needs user-supplied weights: pass weights_path (features.weights_path)")
         path = Path(weights_path)
@@ -91,7 +100,9 @@ class SuperPointExtractor:
         self.nms_radius = int(nms_radius)
         self.detection_threshold = float(detection_threshold)
         self.remove_borders = int(remove_borders)
-        self._net = cached_model(("superpoint", str(path.resolve()), path.stat().st_mtime_ns), lambda: _build(path))
+        self.runtime = resolve_runtime(runtime)
+        key = ("superpoint", str(path.resolve()), path.stat().st_mtime_ns, self.runtime)
+        self._net = cached_model(key, lambda: _build(path, self.runtime))
 
     def extract(self, image: np.ndarray, max_keypoints: int, mask: np.ndarray | None = None) -> Features:
         """SuperPoint features of an RGB uint8 image, at most `max_keypoints`, only inside `mask` when given."""
