@@ -6,16 +6,20 @@ reported position and the requested heading: what a build receives), the registr
 roads (`spotter.vision.lift.registration`), and a 16 x 16 grid of pixel rays per crop is raycast onto the mapped walls
 moved by each building's shift and scored against the true walls (`spotter.eval.landmarks`). On the three tiles of
 docs/bench/lifting-register.json the grid's error is within 0.04 m of the built tiles' keypoints' (median and p90).
-Per tile and pooled (2 cm histograms), for the map as mapped (`off`), one shift per tile (`tile`,
-lift.register_local_sigma_m 0) and the configured registration (`on`).
+Per tile (`tile_id`), pooled and pooled per city seed (2 cm histograms), for the map as mapped (`off`), one shift
+per tile (`tile`, lift.register_local_sigma_m 0), the configured registration (`on`) and each `--local SIGMA:CORR`
+field (`local-SIGMA-CORR`: lift.register_local_sigma_m, lift.register_local_corr_m). `--pose-error none` reports the
+panos at their true poses while the map stays as mapped: what the registration leaves with exact street-view poses.
 Usage: python benchmarks/bench_lifting_registration.py [--layouts eixample,oldtown,helsinki] [--seeds 0,1]
-       [--ranks 5] [--world typical] [--canyon-spacing M] [--out docs/bench/lifting-register-tiles.json]
+       [--ranks 5] [--world typical] [--pose-error LEVEL] [--local 0.5:60,1.5:60] [--canyon-spacing M]
+       [--out docs/bench/lifting-register-tiles.json]
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -65,18 +69,32 @@ def reported_crops(provider: SimProvider, viewpoints) -> list[Crop]:
     return crops
 
 
-def run(layouts: list[str], seeds: list[int], ranks: int, world: str, cfg: SpotterConfig) -> dict:
-    """Per tile: its error without, with a per-tile and with the configured registration; pooled over all tiles."""
+def run(
+    layouts: list[str],
+    seeds: list[int],
+    ranks: int,
+    world: str,
+    cfg: SpotterConfig,
+    pose_error: str | None = None,
+    local: Sequence[tuple[float, float]] = (),
+) -> dict:
+    """Per tile: its error without, with a per-tile, with the configured registration and with each `local`
+    (sigma, corr) field; pooled over all tiles and per city seed. `pose_error` is the panos' reported-pose error
+    level (the world's by default)."""
     variants = {
         "off": None,
         "tile": registration_params(cfg.override({"lift": {"register_local_sigma_m": 0.0}}).lift),
         "on": registration_params(cfg.lift),
     }
+    for sigma, corr in local:
+        lift = {"register_local_sigma_m": sigma, "register_local_corr_m": corr}
+        variants[f"local-{sigma:g}-{corr:g}"] = registration_params(cfg.override({"lift": lift}).lift)
     tiles, hists = [], {k: [] for k in variants}
+    seed_hists: dict[int, dict[str, list[list[int]]]] = {s: {k: [] for k in variants} for s in seeds}
     for seed in seeds:
         for layout in layouts:
             city = SimCity.build(layout, seed=seed, map_error=world)
-            provider = SimProvider(city, seed=seed)
+            provider = SimProvider(city, seed=seed, pose_error=pose_error)
             groups = plan_region(city.mapped, cfg)
             order = sorted(groups, key=lambda t: (-len(groups[t]), t))[:ranks]
             walls, truth = WallIndex.from_map(city.mapped), city.map.walls()
@@ -84,7 +102,7 @@ def run(layouts: list[str], seeds: list[int], ranks: int, world: str, cfg: Spott
                 crops = reported_crops(provider, groups[tile_id])
                 if len(crops) < MIN_VIEWPOINTS:
                     continue
-                row = {"seed": seed, "layout": layout, "rank": rank, "tile": tile_id, "viewpoints": len(crops)}
+                row = {"seed": seed, "layout": layout, "rank": rank, "tile_id": tile_id, "viewpoints": len(crops)}
                 for name, params in variants.items():
                     moved = walls
                     if params is not None:
@@ -94,6 +112,7 @@ def run(layouts: list[str], seeds: list[int], ranks: int, world: str, cfg: Spott
                     errors = grid_errors(moved, crops, truth, cfg.lift.max_depth_m)
                     row[name] = summarise(errors).to_dict()
                     hists[name].append(error_histogram(errors))
+                    seed_hists[seed][name].append(hists[name][-1])
                 tiles.append(row)
                 print(
                     f"{seed} {layout} {rank} {tile_id} {len(crops)} vps: "
@@ -102,7 +121,8 @@ def run(layouts: list[str], seeds: list[int], ranks: int, world: str, cfg: Spott
                 )
     pooled = {k: summarise_histograms(h).to_dict() for k, h in hists.items()}
     print("pooled: " + " ".join(f"{k} {v['median']:.2f}/{v['p90']:.2f}" for k, v in pooled.items()))
-    return {"pooled": pooled, "tiles": tiles}
+    by_seed = {str(s): {k: summarise_histograms(h).to_dict() for k, h in v.items()} for s, v in seed_hists.items()}
+    return {"pooled": pooled, "pooled_by_seed": by_seed, "tiles": tiles}
 
 
 def main() -> None:
@@ -111,6 +131,8 @@ def main() -> None:
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--ranks", type=int, default=5, help="the N busiest tiles of each city")
     ap.add_argument("--world", default="typical")
+    ap.add_argument("--pose-error", default=None, help="the panos' reported-pose error level (default: the world's)")
+    ap.add_argument("--local", default="", help="extra local fields SIGMA:CORR (metres), comma-separated")
     ap.add_argument("--canyon-spacing", type=float, default=None, help="sampling.canyon_spacing_m (0: uniform)")
     ap.add_argument("--out", type=Path, default=Path("docs/bench/lifting-register-tiles.json"))
     args = ap.parse_args()
@@ -118,11 +140,14 @@ def main() -> None:
     if args.canyon_spacing is not None:
         cfg = cfg.override({"sampling": {"canyon_spacing_m": args.canyon_spacing}})
     tic = time.perf_counter()
-    result = run(args.layouts.split(","), [int(s) for s in args.seeds.split(",")], args.ranks, args.world, cfg)
+    local = [(float(a), float(b)) for a, b in (v.split(":") for v in args.local.split(",") if v)]
+    seeds = [int(s) for s in args.seeds.split(",")]
+    result = run(args.layouts.split(","), seeds, args.ranks, args.world, cfg, args.pose_error, local)
     command = "python benchmarks/bench_lifting_registration.py " + " ".join(
-        f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if k != "out" and v is not None
+        f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if k != "out" and v not in (None, "")
     )
-    write_raw_report(args.out, command, {"world": args.world, **result, "seconds": time.perf_counter() - tic})
+    head = {"world": args.world, "pose_error": args.pose_error or args.world}
+    write_raw_report(args.out, command, {**head, **result, "seconds": time.perf_counter() - tic})
 
 
 if __name__ == "__main__":

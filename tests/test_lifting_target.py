@@ -28,10 +28,14 @@ TILES = (("eixample", 0), ("oldtown", 2), ("helsinki", 3))  # layout, rank by vi
     strict=True,
     reason=(
         "issue 13: raycast lands on the mapped walls, so its error is each building's map offset; registering the "
-        "map onto the tile's pano positions with a local field (lift.register_local_sigma_m) takes the pooled error "
-        "0.71 / 1.51 m (one shift per tile) -> 0.62 / 1.49 m (Eixample 0.65 / 1.69, old town 0.50 / 1.35, Helsinki "
-        "0.78 / 1.37 m: docs/bench/lifting-register-local.json): the p90 is met, the median is not; the panos' "
-        "offsets mix the map's offset with their runs' pose error, and triangulated facades need re-posed crops"
+        "map onto the tile's pano positions with a local field (lift.register_local_sigma_m) gives 0.62 / 1.49 m "
+        "pooled here (re-measured at 69e8753; Eixample 0.65 / 1.69, old town 0.50 / 1.35, Helsinki 0.78 / 1.37 m: "
+        "docs/bench/lifting-register-local.json): the p90 is met, the median is not. On 45 tiles (seeds 0-2, "
+        "docs/bench/lifting-register-sweep.json) the registration leaves 0.67 / 1.61 m (seed 2 alone 0.83 / 1.81) "
+        "and no local field of σ 0.5-2 m and length 40-90 m does better than 0.67 / 1.59; with exact street-view "
+        "poses it still leaves 0.55 / 1.35 m (these tiles 0.83, 0.57, 0.44 m median: "
+        "docs/bench/lifting-register-exact-poses.json): the mapped roads do not show each building's own offset, so "
+        "re-posing the crops cannot meet the median; it needs per-building evidence from the facades"
     ),
 )
 def test_default_lifter_meets_the_typical_target():

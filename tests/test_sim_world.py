@@ -14,6 +14,7 @@ from shapely.geometry import LineString, Point, Polygon
 from spotter.config import SpotterConfig
 from spotter.errors import InputError
 from spotter.imagery.base import Viewpoint
+from spotter.imagery.sim import SimProvider
 from spotter.mapdata import Building, MapData, MapSource
 from spotter.osm import DEFAULT_HEIGHT_M
 from spotter.region import RegionSpec, load_map, make_region_provider
@@ -228,6 +229,16 @@ def test_pose_error_follows_the_city_level_unless_given(eixample, base_sim):
     assert [(p.easting, p.northing) for p in exact.panos] == [(p.easting, p.northing) for p in base_sim.panos]
     with pytest.raises(InputError, match="unknown pose error level 'bad'"):
         StreetViewSim(eixample, pose_error="bad", renderer=base_sim.renderer)
+
+
+def test_sim_provider_takes_a_pose_error_level_apart_from_the_map(eixample, base_sim):
+    """bench_lifting_registration's --pose-error none: exact pano poses while the map stays as mapped."""
+    assert SimProvider(eixample).sim.pose_error == "typical"
+    exact = SimProvider(eixample, pose_error="none")
+    assert exact.sim.pose_error == "none" and np.abs(_errors([exact.sim])).max() == 0.0
+    pano = exact.sim.panos[40]
+    assert exact.sim.nearest(pano.easting, pano.northing, 1.0) == pano  # reported where it truly is
+    assert exact.city.mapped is eixample.mapped and eixample.map_error == "typical"
 
 
 def _region(city: SimCity, folder):

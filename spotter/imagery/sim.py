@@ -15,15 +15,23 @@ from spotter.sim.city import SimCity
 
 
 class SimProvider:
-    """ImageryProvider over a SimCity; `epsg` (if given) must be the city's UTM zone."""
+    """ImageryProvider over a SimCity; `epsg` (if given) must be the city's UTM zone; `pose_error` (none | typical |
+    poor) is the reported-pose error level, by default the city's `map_error` level."""
 
     name = "sim"
 
-    def __init__(self, city: SimCity, epsg: int | None = None, seed: int = 0, radius_m: float = 50.0) -> None:
+    def __init__(
+        self,
+        city: SimCity,
+        epsg: int | None = None,
+        seed: int = 0,
+        radius_m: float = 50.0,
+        pose_error: str | None = None,
+    ) -> None:
         if epsg is not None and epsg != city.map.epsg:
             raise InputError(f"sim city is in EPSG:{city.map.epsg}, viewpoints were given in EPSG:{epsg}")
         self.city = city
-        self.sim = StreetViewSim(city, seed=seed)
+        self.sim = StreetViewSim(city, seed=seed, pose_error=pose_error)
         self.radius_m = radius_m
 
     def fetch(self, viewpoint: Viewpoint) -> Crop:
