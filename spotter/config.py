@@ -177,6 +177,10 @@ class LocalizerConfig:
     # `odometry_inlier_m` from the fit (a PnP lock on a look-alike facade), so the odometry's heading drift is followed
     odometry_window_m: float = 50.0
     odometry_inlier_m: float = 3.0
+    # not in the paper (0: R_odo waits for the pairs above): until the pairs can be fitted, R_odo turns the direction
+    # of the last this-many metres of odometry path onto the accepted PnP camera headings (their circular mean), so
+    # the filter follows its walker from the first accepted frame instead of standing still in a gap of PnP positions
+    odometry_heading_path_m: float = 1.0
     sigma_r_scale: float = 3.0
     sigma_r_min_m: float = 2.0
     sigma_r_max_m: float = 50.0

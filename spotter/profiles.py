@@ -32,7 +32,7 @@ The paper's rules and where they are applied (section of the paper -> setting):
 - III-B3 Kalman filter (σ_p0 = 20 m; random walk / GPS-directed / odometry by Procrustes; σ_r = clip(3·RMSE/√N,
   2, 50)), initialised on the first accepted localization: both profiles, no acquisition confirmation and no
   prediction from the PnP track; R_odo fitted once from 5 pairs spanning 5 m and frozen (`odometry_window_m` 0,
-  `procrustes_min_span_m` 5).
+  `procrustes_min_span_m` 5), none before it (`odometry_heading_path_m` 0).
 - III-B4 SpotterGPS: the prior of every frame is the current GPS reading (`fuse_gps_prior` off; a frame between two
   fixes keeps the latest fix, `hold_gps_fix`), so frames are independent; no GPS-consistency re-acquisition.
   Spotter: the previous filtered position with the street-graph filter; no lost-track re-acquisition, no widening of
@@ -82,6 +82,7 @@ PAPER: dict[str, Any] = {
         "gate_filter_sigma": False,
         "odometry_window_m": 0.0,  # R_odo fitted once from the first pairs, then frozen
         "procrustes_min_span_m": 5.0,  # ... 5 pairs spanning 5 m of odometry path
+        "odometry_heading_path_m": 0.0,  # no R_odo before those pairs (none from the PnP camera headings)
         "gps_odometry_prediction": False,  # SpotterGPS predicts from the GPS heading (or a random walk)
         "gps_update": False,  # SpotterGPS's filter takes PnP positions only
         "sigma_r_ref_inliers": 0,  # σ_r = clip(3·RMSE/√N, 2, 50) alone

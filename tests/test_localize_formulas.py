@@ -313,3 +313,29 @@ def test_robust_sigma_grows_sigma_r_beyond_k_standard_deviations_by_hand():
     assert robust_sigma(cfg, kf, np.array([0.0, 30.0]), 4.0) == pytest.approx(8.0)  # 4 · 30 / 15
     assert robust_sigma(cfg, kf, np.array([9.0, 12.0]), 4.0) == pytest.approx(4.0)  # 15 m: not beyond
     assert robust_sigma(LocalizerConfig(innovation_huber_k=0.0), kf, np.array([0.0, 300.0]), 4.0) == 4.0
+
+
+def test_odometry_aligner_starts_from_pnp_headings_until_the_pairs_fit():
+    al = OdometryAligner(CFG)  # the walking direction over the last 1 m of odometry path
+    R_true = _rot(40.0)  # odometry -> UTM
+    north = R_true.T @ np.array([0.0, 1.0])  # a walk due north, seen in the odometry frame
+    for _ in range(3):
+        al.step(*(0.3 * north))
+    al.add_fix(R_true @ al.odo_pos, 0.0)
+    assert al.rotation is None  # 0.9 m walked: too short to tell a direction
+    al.step(*(0.3 * north))
+    al.add_fix(R_true @ al.odo_pos, 0.0)  # 1.2 m walked, looking where the walk goes
+    assert not al.fitted and _angle_deg(al.rotation) == pytest.approx(40.0, abs=1e-9)
+    al.step(*(0.3 * north))
+    al.add_fix(R_true @ al.odo_pos, 20.0)  # a glance 20° aside: the circular mean of 40° and 20° more
+    assert not al.fitted and _angle_deg(al.rotation) == pytest.approx(30.0, abs=1e-9)
+    for _ in range(4):
+        al.step(*(0.3 * north))
+        al.add_fix(R_true @ al.odo_pos, 90.0)
+    # 7 pairs spanning 1.8 m: the pairs' fit replaces the headings' (90° glances no longer count)
+    assert al.fitted and _angle_deg(al.rotation) == pytest.approx(40.0, abs=1e-9)
+    off = OdometryAligner(dataclasses.replace(CFG, odometry_heading_path_m=0.0))  # the paper: pairs only
+    for _ in range(6):
+        off.step(*(0.2 * north))
+    off.add_fix(R_true @ off.odo_pos, 0.0)
+    assert off.rotation is None

@@ -391,6 +391,23 @@ def test_gps_prediction_without_an_alignment_keeps_the_gps_heading():
     assert state.kf.x == pytest.approx([0.0, 0.2])
 
 
+def test_the_heading_bootstrapped_alignment_moves_the_gps_free_filter_only():
+    def bootstrapped() -> TrackState:  # 1 m walked odometry-east, the camera looking due north: R_odo 90°
+        state = TrackState.initial(CFG)
+        for _ in range(5):
+            state.aligner.step(0.2, 0.0)
+        state.accept(1.0, np.zeros(2), 2.0, 0.0, None, CFG.sigma_p0_m, with_odometry=True)
+        assert not state.aligner.fitted and state.aligner.to_world(1.0, 0.0) == pytest.approx([0.0, 1.0])
+        return state
+
+    free = bootstrapped()
+    FreePolicy(CFG).predict(free, frame(1.2, odo=(0.3, 0.0)), prior_of(None), 0.2, 0.2)
+    assert free.kf.x == pytest.approx([0.0, 0.3])  # GPS-free walks on with its walker
+    gps = bootstrapped()
+    GpsPolicy(CFG).predict(gps, frame(1.2, odo=(0.3, 0.0)), prior_of(None, GpsMotion(90.0, 1.0)), 0.2, 0.2)
+    assert gps.kf.x == pytest.approx([0.2, 0.0])  # SpotterGPS waits for the fitted R_odo: the GPS heading
+
+
 def test_gps_fix_of_the_frame_is_fused_into_the_filter():
     plain = dataclasses.replace(CFG, innovation_huber_k=0.0, gps_update_sigma_scale=1.0)
     state = TrackState.initial(plain)

@@ -45,6 +45,7 @@ EXPECTED_PAPER = {
         "gate_filter_sigma": False,
         "odometry_window_m": 0.0,
         "procrustes_min_span_m": 5.0,
+        "odometry_heading_path_m": 0.0,
         "gps_odometry_prediction": False,
         "gps_update": False,
         "sigma_r_ref_inliers": 0,

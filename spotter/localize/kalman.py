@@ -2,7 +2,8 @@
 
 Predict: random walk, GPS-directed, or odometry rotated into UTM by a Procrustes fit (at least 5 PnP–odometry
 pairs spanning `procrustes_min_span_m` of odometry path: 5 m in the paper, 1.5 m by default; the paper fits it once,
-this project refits it robustly over a sliding window). Update: a PnP position with σ_r = clip(3·RMSE/√N, 2, 50).
+this project refits it robustly over a sliding window, and until the pairs fit turns the odometry's recent direction
+onto the accepted PnP camera headings). Update: a PnP position with σ_r = clip(3·RMSE/√N, 2, 50).
 """
 
 from __future__ import annotations
@@ -95,17 +96,28 @@ class OdometryAligner:
         self.odo_path_m = 0.0
         self.pairs: deque[tuple[np.ndarray, np.ndarray, float]] = deque()
         self.rotation: np.ndarray | None = None
+        self.fitted = False  # whether `rotation` comes from the pairs' fit (else from headings, or None)
+        self.recent: deque[np.ndarray] = deque()  # the last steps, `odometry_heading_path_m` of path
+        self.bootstrap: list[complex] = []  # unit phasors of the heading estimates of R_odo's angle
 
     def step(self, dx: float, dy: float) -> None:
         """Integrate one odometry displacement (odometry frame)."""
         self.odo_pos = self.odo_pos + (dx, dy)
         self.odo_path_m += math.hypot(dx, dy)
+        if self.cfg.odometry_heading_path_m > 0:
+            self.recent.append(np.array([dx, dy], dtype=np.float64))
+            while len(self.recent) > 1 and _path(list(self.recent)[1:]) >= self.cfg.odometry_heading_path_m:
+                self.recent.popleft()
 
-    def add_fix(self, position: np.ndarray) -> None:
-        """Pair an accepted PnP position with the odometry position of the same frame; (re)fit when enough."""
+    def add_fix(self, position: np.ndarray, heading_deg: float | None = None) -> None:
+        """Pair an accepted PnP position with the odometry position of the same frame; (re)fit when enough. Until
+        the pairs are enough, with `odometry_heading_path_m` > 0, the PnP camera heading `heading_deg` stands for
+        the walking direction (`heading_rotation`)."""
         window = self.cfg.odometry_window_m
-        if self.rotation is not None and window <= 0:
+        if self.fitted and window <= 0:
             return
+        if not self.fitted and heading_deg is not None:
+            self.heading_rotation(heading_deg)
         self.pairs.append((self.odo_pos.copy(), np.asarray(position, float).copy(), self.odo_path_m))
         while window > 0 and self.odo_path_m - self.pairs[0][2] > window:
             self.pairs.popleft()
@@ -121,7 +133,22 @@ class OdometryAligner:
             if not self._enough(path[keep]):
                 return
             rotation = procrustes_rotation(src[keep], dst[keep])
-        self.rotation = rotation
+        self.rotation, self.fitted = rotation, True
+
+    def heading_rotation(self, heading_deg: float) -> None:
+        """R_odo before the pairs can be fitted: the angle that turns the direction of the last
+        `odometry_heading_path_m` of odometry path onto the camera heading `heading_deg` (a walker looks mostly
+        where they walk), averaged over the accepted frames so far (circular mean, so one glance aside is diluted);
+        nothing while that much path has not been walked."""
+        walked = np.sum(self.recent, axis=0) if self.recent else np.zeros(2)
+        if not self.recent or _path(list(self.recent)) < self.cfg.odometry_heading_path_m:
+            return
+        h = math.radians(heading_deg)
+        angle = math.atan2(math.cos(h), math.sin(h)) - math.atan2(walked[1], walked[0])
+        self.bootstrap.append(complex(math.cos(angle), math.sin(angle)))
+        mean = sum(self.bootstrap) / len(self.bootstrap)
+        a = math.atan2(mean.imag, mean.real)
+        self.rotation = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
 
     def _enough(self, path: np.ndarray) -> bool:
         """At least `procrustes_pairs` pairs spanning `procrustes_min_span_m` of odometry path."""
@@ -132,6 +159,11 @@ class OdometryAligner:
         if self.rotation is None:
             return None
         return self.rotation @ np.array([dx, dy], dtype=np.float64)
+
+
+def _path(steps: list[np.ndarray]) -> float:
+    """Length of a run of odometry steps."""
+    return float(sum(math.hypot(float(d[0]), float(d[1])) for d in steps))
 
 
 class GpsTrack:

@@ -191,9 +191,12 @@ class GpsPolicy(ModePolicy):
         return state.pnp_motion.estimate()
 
     def predict(self, state: TrackState, fin: FrameInput, prior: FramePrior, dt: float, dt_succ: float) -> None:
-        """The aligned odometry step (σ_q `sigma_q_odo_m`) with `gps_odometry_prediction`; else σ_q = v_max·Δt,
-        displaced by speed (at most v_max) × Δt along the prediction motion's heading."""
-        step = state.aligner.to_world(*fin.odo) if fin.odo is not None and self.cfg.gps_odometry_prediction else None
+        """The aligned odometry step (σ_q `sigma_q_odo_m`; R_odo fitted from pairs) with `gps_odometry_prediction`;
+        else σ_q = v_max·Δt, displaced by speed (at most v_max) × Δt along the prediction motion's heading."""
+        # a fitted R_odo only: on tests/test_localize_seeds.py's sequences the one from PnP headings (GPS-free's, until
+        # the pairs fit) took Eixample seq_003 from R@10 m 0.90 to 0.73 at σ 0, where the GPS-directed one held
+        aligned = fin.odo is not None and self.cfg.gps_odometry_prediction and state.aligner.fitted
+        step = state.aligner.to_world(*fin.odo) if aligned else None
         if step is not None:
             state.kf.predict(self.cfg.sigma_q_odo_m, step)
             return

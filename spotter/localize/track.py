@@ -120,7 +120,7 @@ class TrackState:
         else:
             self.kf.commit(*posterior)
         if with_odometry:
-            self.aligner.add_fix(z)
+            self.aligner.add_fix(z, heading_deg)
         self.pnp_motion.add(t, float(z[0]), float(z[1]), sigma_r_m)
         self.rejected.clear()
         self.t_success = t
