@@ -204,10 +204,10 @@ class LocalizerConfig:
     # FrameMemo verifies serially. 1 by default: on 2 cores shared with other builds (load 5-9) 0 was faster end to
     # end in 1 of 4 interleaved pairs (docs/bench/localize-match-threads.json); it can only gain on an idle core
     match_threads: int = 1
-    # not in the paper: the precision of the mnn matcher's similarity products while localizing, int8 (both sets
-    # quantised, torch's int8 GEMM: spotter.vision.matching.similarity_int8) or float32 (exact); the build matches
-    # in float32. int8 by default: over 16 sequences (1600 frames, Eixample and old town) SpotterGPS R@5 m 85.1 ->
-    # 84.9 %, GPS-free 84.5 -> 86.2 %, matching 38 % / 30 % faster (docs/bench/localize-int8.json)
+    # not in the paper: the mnn matcher's products while localizing, int8 (an int8 GEMM picks the query rows that can
+    # match, float32 decides among them: spotter.vision.matching.mutual_nearest_int8, the same pairs as float32) or
+    # float32 (every row; for a CPU without a fast int8 GEMM); the build matches in float32. On the demo sequence
+    # both modes' trajectories are float32's, bit for bit (docs/bench/localize-int8-quiet.json)
     match_precision: str = "int8"
     # not numbered in the paper: verification threshold, what counts as "strongly matched" for the early
     # stop, the neighbour-agreement boost per agreeing candidate, RANSAC confidences, a cold-start pool size

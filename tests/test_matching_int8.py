@@ -1,6 +1,6 @@
-"""The mnn matcher's int8 products (localizer.match_precision int8): quantisation by hand, the padded product against
-exact integer products, the mutual pairs of the padded matrix against the unpadded one, agreement with float32,
-the one-thread limit, and the errors for a bad precision."""
+"""The mnn matcher's int8 filter (localizer.match_precision int8): quantisation by hand, the padded product against
+exact integer products, the filter's error bound, mutual pairs equal to float32's, the one-thread limit, and the
+errors for a bad precision."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ from spotter.vision.matching import (
     MutualNearestNeighbour,
     matcher_from_config,
     mutual_nearest,
+    mutual_nearest_int8,
     quantize,
     similarity_int8,
 )
@@ -40,52 +41,62 @@ def test_quantize_by_hand():
 @pytest.mark.parametrize("n0,n1", [(1, 1), (5, 70), (64, 64), (130, 17), (1024, 1436)])
 def test_padded_product_is_the_exact_integer_product(n0, n1):
     rng = np.random.default_rng(n0 * 7 + n1)
-    d0, d1 = unit(rng, n0), unit(rng, n1)
-    sim, to_cosine = similarity_int8(d0, d1)
-    (q0, s0), (q1, s1) = quantize(d0), quantize(d1)
+    (q0, _), (q1, _) = quantize(unit(rng, n0)), quantize(unit(rng, n1))
+    sim = similarity_int8(q0, q1)
     assert sim.shape[0] % 64 == 0 and sim.shape[1] % 64 == 0 and sim.shape[0] >= n0 and sim.shape[1] >= n1
     exact = q0.astype(np.int64) @ q1.astype(np.int64).T
     np.testing.assert_array_equal(sim[:n0, :n1], exact)
+    # the padding repeats the first row and column: maxima and argmaxima (first of ties) are the exact product's
     np.testing.assert_array_equal(sim[n0:, :n1], np.broadcast_to(exact[0], (sim.shape[0] - n0, n1)))
     np.testing.assert_array_equal(sim[:n0, n1:], np.broadcast_to(exact[:, :1], (n0, sim.shape[1] - n1)))
-    assert to_cosine == pytest.approx(1.0 / (s0 * s1))
-    # the quantised cosines stay within 0.01 of the float32 ones
-    assert np.abs(sim[:n0, :n1] * to_cosine - d0 @ d1.T).max() < 0.01
+    np.testing.assert_array_equal(sim.max(axis=1)[:n0], exact.max(axis=1))
 
 
-@pytest.mark.parametrize("seed", range(4))
-def test_mutual_pairs_of_the_padded_matrix_are_those_of_the_exact_one(seed):
+def _near_matches(rng: np.random.Generator, n0: int, n1: int, noise: float) -> tuple[np.ndarray, np.ndarray]:
+    """Database rows, and query rows that are noisy copies of some (cosines spread around 0.82), exact copies of two
+    and unrelated ones. No database row twice: which of two equal columns float32 picks depends on BLAS's summation
+    order, which differs by the last bit between a product and its rows' (the int8 path multiplies rows alone)."""
+    db = unit(rng, n1)
+    k = n0 // 2
+    q = np.concatenate([db[rng.integers(0, n1, k)] + noise * unit(rng, k), db[:2], unit(rng, n0 - k - 2)])
+    return (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32), db
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("noise", [0.3, 0.6, 0.9])
+def test_int8_mutual_pairs_are_the_float32_pairs(seed, noise):
     rng = np.random.default_rng(seed)
-    n0, n1 = int(rng.integers(3, 300)), int(rng.integers(3, 300))
-    base = unit(rng, n1)
-    # noisy copies of database rows (matches), some exact duplicates (ties), and unrelated rows
-    d0 = np.concatenate([base[rng.integers(0, n1, n0 // 2)] + 0.05 * unit(rng, n0 // 2), unit(rng, n0 - n0 // 2)])
-    d0 /= np.linalg.norm(d0, axis=1, keepdims=True)
-    d1 = np.concatenate([base, base[:3]])
-    sim, to_cosine = similarity_int8(d0, d1)
-    (q0, _), (q1, _) = quantize(d0), quantize(d1)
-    exact = q0.astype(np.int64) @ q1.astype(np.int64).T
-    threshold = 0.82 / to_cosine
-    got, want = mutual_nearest(sim, threshold), mutual_nearest(exact, threshold)
+    d0, d1 = _near_matches(rng, int(rng.integers(8, 700)), int(rng.integers(8, 900)), noise)
+    want = mutual_nearest(d0 @ d1.T, 0.82)
+    got = mutual_nearest_int8(d0, d1, 0.82)
     assert len(want[0]) > 0
-    for g, w in zip(got, want, strict=True):
-        np.testing.assert_array_equal(g, w)
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])
+    np.testing.assert_allclose(got[2], want[2], atol=1e-6)
 
 
-def test_int8_matches_agree_with_float32():
+@pytest.mark.parametrize("seed", range(3))
+def test_the_filter_bound_holds_for_every_pair(seed):
+    rng = np.random.default_rng(seed)
+    d0, d1 = _near_matches(rng, 300, 500, 0.5)
+    (q0, s0), (q1, s1) = quantize(d0), quantize(d1)
+    approx = (q0.astype(np.int64) @ q1.astype(np.int64).T) / (s0 * s1)
+    l1_0, l1_1 = np.abs(q0.astype(np.int64)).sum(axis=1), np.abs(q1.astype(np.int64)).sum(axis=1)
+    bound = (0.5 * (l1_0[:, None] + l1_1[None, :]) + 0.25 * d0.shape[1]) / (s0 * s1)
+    err = np.abs(d0.astype(np.float64) @ d1.astype(np.float64).T - approx)
+    assert (err <= bound).all() and err.max() > 0.1 * bound.min()  # a bound, and not a vacuous one
+
+
+def test_int8_matches_equal_float32_on_a_localizer_sized_pair():
     rng = np.random.default_rng(3)
-    db = unit(rng, 1400)
-    query = db[rng.permutation(1400)[:600]] + 0.04 * unit(rng, 600)
-    query = np.concatenate([query / np.linalg.norm(query, axis=1, keepdims=True), unit(rng, 424)])
-    f0, f1 = feats(query), feats(db)
+    d0, d1 = _near_matches(rng, 1024, 1436, 0.55)
+    f0, f1 = feats(d0), feats(d1)
     m32 = MutualNearestNeighbour(0.82, "float32").match(f0, f1, (1, 1), (1, 1))
     m8 = MutualNearestNeighbour(0.82, "int8").match(f0, f1, (1, 1), (1, 1))
-    pairs32 = dict(zip(m32.idx0.tolist(), m32.idx1.tolist(), strict=True))
-    common = [i for i, (a, b) in enumerate(zip(m8.idx0, m8.idx1, strict=True)) if pairs32.get(int(a)) == int(b)]
-    assert len(m32) > 500 and len(common) >= 0.99 * len(m32)
-    conf32 = dict(zip(m32.idx0.tolist(), m32.confidence.tolist(), strict=True))
-    diff = [abs(m8.confidence[i] - conf32[int(m8.idx0[i])]) for i in common]
-    assert max(diff) < 0.01 / (1 - 0.82)  # a cosine within 0.01, rescaled to the confidence's range
+    assert len(m32) > 100
+    np.testing.assert_array_equal(m8.idx0, m32.idx0)
+    np.testing.assert_array_equal(m8.idx1, m32.idx1)
+    np.testing.assert_allclose(m8.confidence, m32.confidence, atol=1e-5)
 
 
 def test_int8_matching_is_symmetric():
@@ -112,7 +123,7 @@ def test_the_product_runs_on_one_thread_and_leaves_torch_as_it_was():
 
     torch._int_mm = spy
     try:
-        similarity_int8(np.eye(3, 8, dtype=np.float32), np.eye(2, 8, dtype=np.float32))
+        similarity_int8(np.eye(3, 8, dtype=np.int8), np.eye(2, 8, dtype=np.int8))
     finally:
         torch._int_mm = real
     assert seen == [1] and torch.get_num_threads() == before

@@ -85,28 +85,26 @@ def _openmp() -> Any:
     return ThreadpoolController().select(user_api="openmp")
 
 
-def similarity_int8(d0: np.ndarray, d1: np.ndarray) -> tuple[np.ndarray, float]:
-    """The products of the int8-quantised sets (int32, valid until the next call in this thread) and the factor that
-    takes them to cosines. Both sets are padded (`_padded`), so the matrix is at least [N0, N1]: the extra rows and
-    columns repeat the first, which an argmax (first of ties) never prefers, so `mutual_nearest` on it gives the
-    pairs of the [N0, N1] matrix (a view of that corner made every argmax about 2x slower than the contiguous whole).
+def similarity_int8(q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
+    """The products of two int8 code sets (int32, valid until the next call in this thread). Both sets are padded
+    (`_padded`), so the matrix is at least [N0, N1]: the extra rows and columns repeat the first, which neither a
+    maximum nor an argmax (first of ties) is changed by (a view of the [N0, N1] corner made every argmax and maximum
+    about 2x slower than the contiguous whole).
 
     torch._int_mm is the int8 GEMM with int32 accumulation (oneDNN, VNNI where the CPU has it): on one core of an
-    AVX-512 EPYC 1024x1436x64 took 0.48 ms against 2.7-4.7 ms for numpy's float32 product, and its sums are exact
-    integers, so only the quantisation (about 1/250 of a descriptor's largest component) differs from float32.
+    AVX-512 EPYC 1024x1436x64 took 0.48 ms against 2.7-4.7 ms for numpy's float32 product, and its sums are exact.
     It runs on one OpenMP thread (the limit is the calling thread's own): a second one only competes with the
     localizer's prefetching extraction, and on 2 busy cores two threads took 20 ms per product against 0.36 ms.
     """
     import torch
 
-    (q0, s0), (q1, s1) = quantize(d0), quantize(d1)
     a, b = torch.from_numpy(_padded(q0)), torch.from_numpy(_padded(q1)).T
     n = a.shape[0] * b.shape[1]
     buf = _scratch("i32", n, lambda size: torch.empty(size, dtype=torch.int32))
     torch.get_num_threads()  # torch's set-up of this thread's OpenMP first: on a new thread it would undo the limit
     with _openmp().limit(limits=1):
         sim = torch._int_mm(a, b) if buf is None else torch._int_mm(a, b, out=buf[:n].view(a.shape[0], b.shape[1]))
-    return sim.numpy(), 1.0 / (s0 * s1)
+    return sim.numpy()
 
 
 def mutual_nearest(sim: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -127,12 +125,35 @@ def mutual_nearest(sim: np.ndarray, threshold: float) -> tuple[np.ndarray, np.nd
     return rows, nn01[rows], best[rows]
 
 
+def mutual_nearest_int8(d0: np.ndarray, d1: np.ndarray, min_cosine: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`mutual_nearest(d0 @ d1.T, min_cosine)` with the int8 product as a filter: the quantised cosines bound every
+    row's best cosine, so only rows whose bound reaches `min_cosine` can be in the answer, and only those rows are
+    multiplied again in float32; from them the pairs are the float32 product's (up to BLAS's summation order).
+
+    Bound: with d = q/s + r, |r| <= 1/(2s) per component, |d0_i . d1_j - q0_i . q1_j / (s0 s1)| is at most
+    |q0_i|_1 / (2 s0 s1) + |q1_j|_1 / (2 s0 s1) + D / (4 s0 s1). A row outside the filter has every cosine at or
+    below `min_cosine`, so it can be neither a match nor the best row of a matched column.
+    """
+    (q0, s0), (q1, s1) = quantize(d0), quantize(d1)
+    sim = similarity_int8(q0, q1)
+    to_cosine = 1.0 / (s0 * s1)
+    l1_0 = np.abs(q0.astype(np.int32)).sum(axis=1)
+    l1_1 = int(np.abs(q1.astype(np.int32)).sum(axis=1).max())
+    err = (0.5 * (l1_0 + l1_1) + 0.25 * d0.shape[1]) * to_cosine + 1e-5  # 1e-5: float32 rounding of d * s
+    best = sim.max(axis=1)[: len(d0)] * to_cosine
+    keep = np.flatnonzero(best + err > min_cosine)
+    if len(keep) == 0:
+        return keep, keep.copy(), np.zeros(0, np.float32)
+    rows, cols, cos = mutual_nearest(_similarity(np.ascontiguousarray(d0[keep]), d1), min_cosine)
+    return keep[rows], cols, cos
+
+
 class MutualNearestNeighbour:
     """Pairs that are each other's best cosine match and exceed `min_cosine`; confidence rescales the cosine.
 
     confidence = (cos - min_cosine) / (1 - min_cosine), so the weakest accepted match scores 0 and an exact one 1.
-    `precision` is that of the similarity products: float32, or int8 (both sets quantised, `similarity_int8`: about
-    6x faster, the cosines within about 0.005 of float32's, so pairs near a tie or the threshold may differ).
+    `precision` is that of the similarity products: float32, or int8 (`mutual_nearest_int8`: the int8 product picks
+    the rows that can match, float32 decides among them, so the pairs are float32's at a fraction of its cost).
     """
 
     name = "mnn"
@@ -153,9 +174,7 @@ class MutualNearestNeighbour:
             return _empty()
         d0, d1 = np.asarray(f0.descriptors, np.float32), np.asarray(f1.descriptors, np.float32)
         if self.precision == "int8":
-            sim, to_cosine = similarity_int8(d0, d1)
-            idx0, idx1, best = mutual_nearest(sim, self.min_cosine / to_cosine)
-            cos = best.astype(np.float64) * to_cosine
+            idx0, idx1, cos = mutual_nearest_int8(d0, d1, self.min_cosine)
         else:
             idx0, idx1, cos = mutual_nearest(_similarity(d0, d1), self.min_cosine)
         conf = np.clip((cos - self.min_cosine) / (1.0 - self.min_cosine), 0.0, 1.0)
