@@ -262,6 +262,10 @@ class LocalizerConfig:
     # is older than confirm_window_s); False: always (the last one waits). A 102-inlier position 0.4 m off was
     # replaced by a 39-inlier one on a look-alike 70 m away, which the next frame confirmed (GPS-free, old town)
     confirm_keep_stronger: bool = True
+    # GPS-free (not in the paper; 0: never): a pending PnP position older than confirm_window_s is carried along the
+    # odometry (R_odo, or its own camera heading before R_odo exists) for up to this long, and a PnP position within
+    # confirm_radius_m + confirm_sigma_k·σ + half the path walked since of where it was carried confirms it
+    confirm_odometry_s: float = 10.0
     # GPS-free without a track (a start a user has, or a lost track): the search radius is 38·λ + k·σ of the
     # acquisition prior, and a first PnP position farther than k·σ + v_max·Δt + m_PnP from the prior is rejected.
     # 1.5, not 3: a σ-30 start at k 3 searched 170 m around it, where look-alikes outranked the true place in retrieval

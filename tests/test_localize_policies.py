@@ -408,6 +408,36 @@ def test_the_heading_bootstrapped_alignment_moves_the_gps_free_filter_only():
     assert gps.kf.x == pytest.approx([0.2, 0.0])  # SpotterGPS waits for the fitted R_odo: the GPS heading
 
 
+def carried_walk(mode: str, seconds: float) -> tuple:
+    """A pending PnP position at the origin (σ_r 3 m, the camera looking due north), then `seconds` of walking 0.3 m
+    per 0.2 s frame odometry-east (no R_odo yet): the policy and the state."""
+    policy, state = policy_for(mode, CFG), TrackState.initial(CFG)
+    seen(policy, state, frame(0.0))
+    assert not policy.confirmed(state, 0.0, np.zeros(2), 3.0, 0.0)
+    for k in range(1, round(seconds / 0.2) + 1):
+        seen(policy, state, frame(0.2 * k, odo=(0.3, 0.0)))
+    return policy, state
+
+
+def test_gps_free_carries_a_pending_position_along_the_odometry():
+    # after 1.2 m the walk's direction (odometry-east) is turned onto the pending frame's heading (north); after 5 s
+    # (7.5 m) the pending position is carried to (0, 7.5) with 3.75 m more reach: 5 + 2·√(3² + 3²) + 3.75 = 17.24 m
+    policy, state = carried_walk("free", 5.0)
+    where, extra = policy.carried(state, 5.0)
+    assert where == pytest.approx([0.0, 7.5]) and extra == pytest.approx(3.75)
+    assert policy.confirmed(state, 5.0, np.array([0.0, 17.5]), 3.0, 0.0)  # 10 m from it, 5 s after it
+    assert state.agreed[0] == 5.0 and state.agreed[1] == pytest.approx([0.0, 7.5])
+    assert state.agreed[2] == pytest.approx(6.75)
+    policy, state = carried_walk("free", 5.0)
+    assert not policy.confirmed(state, 5.0, np.array([17.5, 7.5]), 3.0, 0.0)  # 17.5 m east of it: the new pending
+    assert state.pending[0] == 5.0
+    policy, state = carried_walk("free", CFG.confirm_odometry_s + 0.2)  # carried for at most confirm_odometry_s
+    assert policy.carried(state, CFG.confirm_odometry_s + 0.2) is None
+    policy, state = carried_walk("gps", 5.0)  # SpotterGPS does not carry it
+    assert policy.carried(state, 5.0) is None
+    assert not policy.confirmed(state, 5.0, np.array([0.0, 7.5]), 3.0, 0.0)
+
+
 def test_gps_fix_of_the_frame_is_fused_into_the_filter():
     plain = dataclasses.replace(CFG, innovation_huber_k=0.0, gps_update_sigma_scale=1.0)
     state = TrackState.initial(plain)

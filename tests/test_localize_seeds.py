@@ -198,21 +198,20 @@ def layouts(tmp_path_factory):
 
 
 # measured values of the targets not met today, per (test, layout); a strict xfail fails the day its target is met
-# (measured 2026-12-25 at 22a07c4 + the PnP-heading start of R_odo (localizer.odometry_heading_path_m) on an AMD
-# EPYC: each over its layout's 4 sequences, 240 frames; the module printed each layout's summary,
+# (measured 2026-12-25 at c981e04 + the pending PnP position carried along the odometry (localizer.confirm_odometry_s)
+# on an AMD EPYC: each over its layout's 4 sequences, 240 frames; the module printed each layout's summary,
 # docs/bench/localize-seeds.txt)
 NOT_MET: dict[tuple[str, str], str] = {
-    ("free_r10", "eixample"): "issue 15: GPS-free R@10 m 0.525 pooled over 240 frames from the σ-30 first fix "
-    "(target 0.90; per sequence 0.83 / 0.42 / 0.82 / 0.03; mean APE 13.41 m; seq_003: a PnP position 0.7 m off "
-    "from 40 inliers on frame 1 found no second one within 3 s to confirm it, so the filter never started and the "
-    "run reported the 13-19 m first fix)",
-    ("free_r10", "oldtown"): "issue 15: GPS-free R@10 m 0.675 pooled over 240 frames from the σ-30 first fix "
-    "(target 0.90; per sequence 0.00 / 0.97 / 0.75 / 0.98; mean APE 19.11 m)",
+    ("free_r10", "eixample"): "issue 15: GPS-free R@10 m 0.800 pooled over 240 frames from the σ-30 first fix "
+    "(target 0.90; per sequence 0.87 / 0.53 / 0.82 / 0.98; mean APE 8.58 m; seq_001 reports the 25-29 m first fix "
+    "until its first PnP positions on frame 28, where at σ 0 no frame before localizes either)",
+    ("free_r10", "oldtown"): "issue 15: GPS-free R@10 m 0.679 pooled over 240 frames from the σ-30 first fix "
+    "(target 0.90; per sequence 0.00 / 0.98 / 0.75 / 0.98; mean APE 18.89 m)",
     ("free_kept", "oldtown"): "issue 15: the GPS-free track from the σ-30 first fix was lost on 1 of 4 sequences "
-    "(seq_000 never within 10 m, mean APE 60.7 m: a look-alike 52 m off, 47-56 inliers with the camera heading 100° "
-    "from the truth, confirmed on frames 3 and 5)",
-    ("gps_r5", "eixample"): "issue 15: SpotterGPS R@5 m 0.692 at σ 0 pooled over 240 frames (target 0.85; mean APE "
-    "4.17 m against 6.43 m of the recorded GPS fixes)",
+    "(seq_000 never within 10 m, mean APE 60.6 m: a look-alike 52 m off, up to 52 inliers with the camera heading 100° "
+    "from the truth, confirmed on frames 3 and 5; the true place gave one PnP position in 60 frames)",
+    ("gps_r5", "eixample"): "issue 15: SpotterGPS R@5 m 0.613 at σ 0 pooled over 240 frames (target 0.85; mean APE "
+    "4.74 m against 6.43 m of the recorded GPS fixes)",
 }
 
 
@@ -246,9 +245,9 @@ def test_the_gps_free_runs_start_from_the_first_fix_of_the_sigma30_variant(layou
 
 @pytest.mark.xfail(
     strict=True,
-    reason="issue 15: SpotterGPS mean APE 13.58 m at σ 30 against 3.95 m at σ 0 pooled over 960 frames of both layouts "
-    "(3.44x, target 1.3x; Eixample 17.24 vs 4.17 m, old town 9.91 vs 3.73 m; 22a07c4 on an AMD EPYC): Eixample seq_000 "
-    "locks on a look-alike 40 m off (R@10 m 0.05 at σ 30), the frames before a first PnP position report the smoothed "
+    reason="issue 15: SpotterGPS mean APE 12.77 m at σ 30 against 4.13 m at σ 0 pooled over 960 frames of both layouts "
+    "(3.09x, target 1.3x; Eixample 15.89 vs 4.74 m, old town 9.66 vs 3.53 m; c981e04 on an AMD EPYC): Eixample seq_000 "
+    "locks on a look-alike 40 m off (R@10 m 0.00 at σ 30), the frames before a first PnP position report the smoothed "
     "σ-30 fixes",
 )
 def test_spotter_gps_mean_ape_at_sigma30_at_most_1_3_times_sigma0_pooled(both):

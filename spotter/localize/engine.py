@@ -186,7 +186,7 @@ class Localizer:
             policy.rejected(st, fin.t, z)
             ms["filter"] += _ms(tic)
             return self._record(fin, "rejected_by_gate", pnp, attempt.tried, sigma_r, ms, window)
-        if st.kf is None and not policy.confirmed(st, fin.t, z, sigma_r):
+        if st.kf is None and not policy.confirmed(st, fin.t, z, sigma_r, pnp.heading_deg):
             ms["filter"] += _ms(tic)
             return self._record(fin, "unconfirmed", pnp, attempt.tried, sigma_r, ms, window)
         cfg = self.cfg

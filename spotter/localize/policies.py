@@ -115,23 +115,29 @@ class ModePolicy(ABC):
         """The gate rejected PnP position `z`: whether that loses the track (then dropped here)."""
         return False
 
-    def confirmed(self, state: TrackState, t: float, z: np.ndarray, sigma_r_m: float = 0.0) -> bool:
+    def confirmed(
+        self, state: TrackState, t: float, z: np.ndarray, sigma_r_m: float = 0.0, heading_deg: float | None = None
+    ) -> bool:
         """Acquisition: whether z (σ_r `sigma_r_m`) agrees with the pending PnP position (within v_max·Δt +
-        `confirm_radius_m` + `confirm_sigma_k`·√(σ_r1² + σ_r2²), at most `confirm_window_s` later); if not, z
-        becomes the pending one (with `confirm_keep_stronger` only when its σ_r is no larger than the pending one's or
-        that one is older than `confirm_window_s`). On agreement the pending position is kept as `agreed` for the
-        filter's start (with `confirm_fused_start`). Always confirmed with `confirm_window_s` 0: the paper starts the
-        filter on the first accepted localization."""
+        `confirm_radius_m` + `confirm_sigma_k`·√(σ_r1² + σ_r2²), at most `confirm_window_s` later; or, later still,
+        with where the odometry carried it, see `carried`); if not, z becomes the pending one (with
+        `confirm_keep_stronger` only when its σ_r is no larger than the pending one's or that one is older than
+        `confirm_window_s`), with its camera heading `heading_deg` for carrying it. On agreement the pending position
+        is kept as `agreed` for the filter's start (with `confirm_fused_start`). Always confirmed with
+        `confirm_window_s` 0: the paper starts the filter on the first accepted localization."""
         cfg = self.cfg
         if cfg.confirm_window_s <= 0:
             return True
         if state.pending is not None:
             t0, z0, sigma0 = state.pending
-            reach = (
-                cfg.v_max_mps * (t - t0) + cfg.confirm_radius_m + cfg.confirm_sigma_k * math.hypot(sigma0, sigma_r_m)
-            )
-            if t - t0 <= cfg.confirm_window_s and float(np.linalg.norm(z - z0)) <= reach:
+            spread = cfg.confirm_radius_m + cfg.confirm_sigma_k * math.hypot(sigma0, sigma_r_m)
+            if t - t0 <= cfg.confirm_window_s and float(np.linalg.norm(z - z0)) <= cfg.v_max_mps * (t - t0) + spread:
                 state.agreed = state.pending if cfg.confirm_fused_start else None
+                state.pending = None
+                return True
+            carried = self.carried(state, t)
+            if carried is not None and float(np.linalg.norm(z - carried[0])) <= spread + carried[1]:
+                state.agreed = (t, carried[0], sigma0 + carried[1]) if cfg.confirm_fused_start else None
                 state.pending = None
                 return True
         if (
@@ -141,7 +147,14 @@ class ModePolicy(ABC):
             or sigma_r_m <= state.pending[2]
         ):
             state.pending = (t, z.copy(), float(sigma_r_m))
+            al = state.aligner
+            state.pending_carry = (t, al.odo_pos.copy(), heading_deg, al.rotation)
         return False
+
+    def carried(self, state: TrackState, t: float) -> tuple[np.ndarray, float] | None:
+        """Where the odometry has carried the pending PnP position by `t`, with the extra reach its heading error
+        allows; None (the default: SpotterGPS) when it is not carried."""
+        return None
 
 
 class GpsPolicy(ModePolicy):
@@ -291,6 +304,8 @@ class FreePolicy(ModePolicy):
     def observe(self, state: TrackState, fin: FrameInput) -> FramePrior:
         """Anchor the acquisition prior at the first frame's time and, while acquiring, carry it along the aligned
         odometry; no fix, no GPS motion."""
+        if state.kf is None:
+            self.carry_rotation(state)
         if state.acquire is not None:
             state.acquire = state.acquire.anchored(fin.t)
             if fin.odo is not None and state.kf is None and state.aligner.rotation is not None:
@@ -342,6 +357,36 @@ class FreePolicy(ModePolicy):
         if prev is None and window is not None and window.gate_m is not None:
             return Gate(window.centre, window.gate_m)
         return Gate(prev, gate_threshold_free(self.cfg, dt_succ))
+
+    def carried(self, state: TrackState, t: float) -> tuple[np.ndarray, float] | None:
+        """Past `confirm_window_s` and up to `confirm_odometry_s` after it was found, the pending PnP position moved
+        by the odometry walked since, rotated by R_odo or, before R_odo exists, by the pending frame's camera heading
+        against the direction of the first `odometry_heading_path_m` walked since (a walker looks mostly where they
+        walk); the extra reach is half the path walked since (a heading about 30° off). A single right position then
+        waits for a second one through a gap of PnP positions instead of expiring: `tests/test_localize_seeds.py`'s
+        Eixample seq_003 found one 0.7 m off on frame 1 and the next right one 8 s later."""
+        carry, pending, cfg = state.pending_carry, state.pending, self.cfg
+        if carry is None or pending is None or carry[0] != pending[0] or t - pending[0] > cfg.confirm_odometry_s:
+            return None
+        moved = state.aligner.odo_pos - carry[1]
+        rotation = carry[3]
+        if rotation is None:
+            return None
+        return pending[1] + rotation @ moved, 0.5 * float(np.linalg.norm(moved))
+
+    def carry_rotation(self, state: TrackState) -> None:
+        """Acquiring, once `odometry_heading_path_m` of odometry was walked since the pending PnP position: the rotation
+        that turns that walk's direction onto the pending frame's camera heading (for `carried`)."""
+        carry = state.pending_carry
+        if carry is None or carry[3] is not None or carry[2] is None or self.cfg.odometry_heading_path_m <= 0:
+            return
+        moved = state.aligner.odo_pos - carry[1]
+        if float(np.linalg.norm(moved)) < self.cfg.odometry_heading_path_m:
+            return
+        h = math.radians(carry[2])
+        angle = math.atan2(math.cos(h), math.sin(h)) - math.atan2(moved[1], moved[0])
+        c, s = math.cos(angle), math.sin(angle)
+        state.pending_carry = (*carry[:3], np.array([[c, -s], [s, c]]))
 
     def rejected(self, state: TrackState, t: float, z: np.ndarray) -> bool:
         """While tracking, a run of agreeing rejections (`disowned`) loses the track, re-acquired around both."""

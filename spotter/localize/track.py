@@ -33,7 +33,9 @@ class TrackState:
     - `heading_deg`: the camera heading of the last localized frame (reported on every frame).
     - `last_fix`: the latest GPS fix seen (t, easting, northing, σ), whatever the mode.
     - `pending`: acquisition, a PnP position (with its time and σ_r) awaiting a second one that agrees with it;
-      `agreed`: the pending position a confirming one agreed with, until the filter starts from both.
+      `agreed`: the pending position a confirming one agreed with, until the filter starts from both;
+      `pending_carry`: (its time, the odometry position then, its camera heading, the rotation that carries odometry
+      to UTM or None while unknown) for carrying it along the odometry (GPS-free, policies.FreePolicy.carried).
     - `acquire`: GPS-free, the acquisition prior searched around while `kf` is None (None: kidnapped, or GPS mode).
     - `rejected`: GPS-free, the PnP positions the gate rejected in a row while the filter held.
     - `radius`: the adaptive search radius (λ); `aligner`: the odometry-to-UTM rotation; `gps_motion`: motion from
@@ -55,6 +57,7 @@ class TrackState:
     last_fix: TimedFix | None = None
     pending: PendingPosition | None = None
     agreed: PendingPosition | None = None
+    pending_carry: tuple[float, np.ndarray, float | None, np.ndarray | None] | None = None
     acquire: AcquisitionPrior | None = None
     rejected: list[TimedPosition] = field(default_factory=list)
 
