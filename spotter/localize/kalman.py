@@ -145,24 +145,14 @@ class OdometryAligner:
             return
         self.bootstrap.append(complex(math.cos(angle), math.sin(angle)))
         mean = sum(self.bootstrap) / len(self.bootstrap)
-        self.rotation = _rotation(math.atan2(mean.imag, mean.real))
+        self.rotation = rotation_2d(math.atan2(mean.imag, mean.real))
 
     def heading_angle(self, heading_deg: float) -> float | None:
         """R_odo's angle (radians) if the last `odometry_heading_path_m` of odometry path went where the camera
         heading `heading_deg` looks; None while that much path has not been walked (or the setting is 0)."""
         if not self.recent or _path(list(self.recent)) < self.cfg.odometry_heading_path_m:
             return None
-        walked = np.sum(self.recent, axis=0)
-        h = math.radians(heading_deg)
-        return math.atan2(math.cos(h), math.sin(h)) - math.atan2(walked[1], walked[0])
-
-    def rotation_for(self, heading_deg: float) -> np.ndarray | None:
-        """The rotation that carries odometry to UTM now: the aligner's, else the one `heading_deg` implies
-        (`heading_angle`), else None."""
-        if self.rotation is not None:
-            return self.rotation
-        angle = self.heading_angle(heading_deg)
-        return None if angle is None else _rotation(angle)
+        return heading_walk_angle(heading_deg, np.sum(self.recent, axis=0))
 
     def _enough(self, path: np.ndarray) -> bool:
         """At least `procrustes_pairs` pairs spanning `procrustes_min_span_m` of odometry path."""
@@ -175,9 +165,16 @@ class OdometryAligner:
         return self.rotation @ np.array([dx, dy], dtype=np.float64)
 
 
-def _rotation(angle: float) -> np.ndarray:
+def rotation_2d(angle: float) -> np.ndarray:
     """The 2x2 rotation by `angle` radians (counter-clockwise)."""
     return np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+
+
+def heading_walk_angle(heading_deg: float, walked: np.ndarray) -> float:
+    """The angle (radians, counter-clockwise) that turns the odometry direction `walked` [dx, dy] onto the camera
+    heading `heading_deg` (degrees clockwise from north): R_odo's angle if the walker looked where they walked."""
+    h = math.radians(heading_deg)
+    return math.atan2(math.cos(h), math.sin(h)) - math.atan2(float(walked[1]), float(walked[0]))
 
 
 def _path(steps: list[np.ndarray]) -> float:

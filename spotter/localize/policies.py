@@ -26,7 +26,7 @@ import numpy as np
 
 from spotter.config import LocalizerConfig
 from spotter.localize.frames import FrameInput
-from spotter.localize.kalman import fallback_process_sigma, robust_sigma
+from spotter.localize.kalman import fallback_process_sigma, heading_walk_angle, robust_sigma, rotation_2d
 from spotter.localize.priors import (
     AcquisitionPrior,
     GpsMotion,
@@ -383,10 +383,7 @@ class FreePolicy(ModePolicy):
         moved = state.aligner.odo_pos - carry[1]
         if float(np.linalg.norm(moved)) < self.cfg.odometry_heading_path_m:
             return
-        h = math.radians(carry[2])
-        angle = math.atan2(math.cos(h), math.sin(h)) - math.atan2(moved[1], moved[0])
-        c, s = math.cos(angle), math.sin(angle)
-        state.pending_carry = (*carry[:3], np.array([[c, -s], [s, c]]))
+        state.pending_carry = (*carry[:3], rotation_2d(heading_walk_angle(carry[2], moved)))
 
     def rejected(self, state: TrackState, t: float, z: np.ndarray) -> bool:
         """While tracking, a run of agreeing rejections (`disowned`) loses the track, re-acquired around both."""
