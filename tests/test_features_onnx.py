@@ -27,16 +27,15 @@ def _image(h: int, w: int, seed: int = 0) -> np.ndarray:
     return img
 
 
-@needs_onnx
-@pytest.mark.parametrize("max_keypoints, mask", [(512, False), (1024, True)])
-def test_onnx_xfeat_matches_torch_keypoints_scores_and_descriptors(tmp_path, monkeypatch, max_keypoints, mask):
-    monkeypatch.setenv("SPOTTER_CACHE_DIR", str(tmp_path))
-    img = _image(200, 328)
+def _torch_and_onnx(cfg: FeatureConfig, img: np.ndarray, max_keypoints: int, mask: bool) -> None:
+    """Both runtimes' features of `img` (with a mask over its left half when `mask`) are the same: keypoints,
+    scores within 1e-4 and descriptors within 1e-3."""
     m = np.zeros(img.shape[:2], bool)
     m[:, : img.shape[1] // 2] = True
-    cfg = FeatureConfig()
     ref = extractor_from_config(cfg, runtime="torch").extract(img, max_keypoints, m if mask else None)
-    out = extractor_from_config(cfg, runtime="onnx").extract(img, max_keypoints, m if mask else None)
+    onnx = extractor_from_config(cfg, runtime="onnx")
+    assert onnx.runtime == "onnx"
+    out = onnx.extract(img, max_keypoints, m if mask else None)
     assert len(ref) > 100 and abs(len(out) - len(ref)) <= 2
     dist, idx = cKDTree(ref.keypoints).query(out.keypoints)
     same = dist < 1e-3
@@ -48,21 +47,17 @@ def test_onnx_xfeat_matches_torch_keypoints_scores_and_descriptors(tmp_path, mon
 
 @needs_onnx
 @pytest.mark.parametrize("max_keypoints, mask", [(512, False), (1024, True)])
+def test_onnx_xfeat_matches_torch_keypoints_scores_and_descriptors(tmp_path, monkeypatch, max_keypoints, mask):
+    monkeypatch.setenv("SPOTTER_CACHE_DIR", str(tmp_path))
+    _torch_and_onnx(FeatureConfig(), _image(200, 328), max_keypoints, mask)
+
+
+@needs_onnx
+@pytest.mark.parametrize("max_keypoints, mask", [(512, False), (1024, True)])
 def test_onnx_superpoint_matches_torch_keypoints_scores_and_descriptors(tmp_path, monkeypatch, max_keypoints, mask):
     monkeypatch.setenv("SPOTTER_CACHE_DIR", str(tmp_path))
     cfg = FeatureConfig(backend="superpoint", weights_path=str(superpoint_checkpoint(tmp_path / "sp.pth", seed=3)))
-    img = _image(203, 330)  # not whole 8-px cells: the padded input is 208 x 336
-    m = np.zeros(img.shape[:2], bool)
-    m[:, : img.shape[1] // 2] = True
-    ref = extractor_from_config(cfg, runtime="torch").extract(img, max_keypoints, m if mask else None)
-    out = extractor_from_config(cfg, runtime="onnx").extract(img, max_keypoints, m if mask else None)
-    assert extractor_from_config(cfg, runtime="onnx").runtime == "onnx"
-    assert len(ref) > 100 and abs(len(out) - len(ref)) <= 2
-    dist, idx = cKDTree(ref.keypoints).query(out.keypoints)
-    same = dist < 1e-3
-    assert same.mean() >= 0.99
-    assert np.abs(out.scores[same] - ref.scores[idx[same]]).max() < 1e-4
-    assert np.abs(out.descriptors[same] - ref.descriptors[idx[same]]).max() < 1e-3
+    _torch_and_onnx(cfg, _image(203, 330), max_keypoints, mask)  # not whole 8-px cells: padded to 208 x 336
     (cached,) = (tmp_path / "onnx").glob("superpoint-*.onnx")
     assert re.fullmatch(r"superpoint-[0-9a-f]{16}-1x1x208x336\.onnx", cached.name), cached.name
 
