@@ -13,6 +13,7 @@ from spotter.errors import InputError
 from spotter.vision.features.base import Features
 from spotter.vision.matching import (
     MutualNearestNeighbour,
+    int8_codes,
     matcher_from_config,
     mutual_nearest,
     mutual_nearest_int8,
@@ -141,3 +142,16 @@ def test_the_localizer_matches_in_int8_by_default_and_the_build_in_float32():
     assert cfg.localizer.match_precision == "int8"
     assert matcher_from_config(cfg.features).precision == "float32"
     assert matcher_from_config(cfg.features, cfg.localizer.match_precision).precision == "int8"
+
+
+def test_codes_are_cached_per_array_and_made_anew_for_another():
+    rng = np.random.default_rng(9)
+    d = unit(rng, 100)
+    first = int8_codes(d)
+    q, scale = quantize(d)
+    assert first.codes.shape == (128, 64) and first.scale == scale
+    np.testing.assert_array_equal(first.codes[:100], q)
+    np.testing.assert_array_equal(first.l1, np.abs(q.astype(np.int64)).sum(axis=1))
+    assert int8_codes(d) is first  # the same array: no second quantisation
+    other = d * 0.5
+    assert int8_codes(other) is not first and int8_codes(other).scale == pytest.approx(2 * scale)

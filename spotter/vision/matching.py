@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import functools
 import threading
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -125,6 +127,42 @@ def mutual_nearest(sim: np.ndarray, threshold: float) -> tuple[np.ndarray, np.nd
     return rows, nn01[rows], best[rows]
 
 
+@dataclass(frozen=True)
+class Int8Codes:
+    """A descriptor set's int8 codes padded to whole blocks of rows (`_padded`), their scale (`quantize`) and each
+    real row's L1 norm in code units (for the filter's bound)."""
+
+    codes: np.ndarray
+    scale: float
+    l1: np.ndarray
+
+
+# The codes of the descriptor sets matched last, by array identity (the entry holds the array, so its id is not
+# reused while cached): a frame's query meets ~8 candidates and a candidate recurs over consecutive frames, and
+# quantising and summing a 1024x64 set cost about 0.1 ms each time. The arrays are read, never written, once matched.
+_CODES: OrderedDict[int, tuple[np.ndarray, Int8Codes]] = OrderedDict()
+_CODES_MAX = 64
+_CODES_LOCK = threading.Lock()
+
+
+def int8_codes(d: np.ndarray) -> Int8Codes:
+    """The Int8Codes of descriptor array `d`, from the cache when this very array was quantised lately."""
+    key = id(d)
+    with _CODES_LOCK:
+        hit = _CODES.get(key)
+        if hit is not None and hit[0] is d:
+            _CODES.move_to_end(key)
+            return hit[1]
+    q, scale = quantize(d)
+    codes = Int8Codes(_padded(q), scale, np.abs(q.astype(np.int32)).sum(axis=1))
+    with _CODES_LOCK:
+        _CODES[key] = (d, codes)
+        _CODES.move_to_end(key)
+        while len(_CODES) > _CODES_MAX:
+            _CODES.popitem(last=False)
+    return codes
+
+
 def mutual_nearest_int8(d0: np.ndarray, d1: np.ndarray, min_cosine: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`mutual_nearest(d0 @ d1.T, min_cosine)` with the int8 product as a filter: the quantised cosines bound every
     row's best cosine, so only rows whose bound reaches `min_cosine` can be in the answer, and only those rows are
@@ -134,12 +172,10 @@ def mutual_nearest_int8(d0: np.ndarray, d1: np.ndarray, min_cosine: float) -> tu
     |q0_i|_1 / (2 s0 s1) + |q1_j|_1 / (2 s0 s1) + D / (4 s0 s1). A row outside the filter has every cosine at or
     below `min_cosine`, so it can be neither a match nor the best row of a matched column.
     """
-    (q0, s0), (q1, s1) = quantize(d0), quantize(d1)
-    sim = similarity_int8(q0, q1)
-    to_cosine = 1.0 / (s0 * s1)
-    l1_0 = np.abs(q0.astype(np.int32)).sum(axis=1)
-    l1_1 = int(np.abs(q1.astype(np.int32)).sum(axis=1).max())
-    err = (0.5 * (l1_0 + l1_1) + 0.25 * d0.shape[1]) * to_cosine + 1e-5  # 1e-5: float32 rounding of d * s
+    c0, c1 = int8_codes(d0), int8_codes(d1)
+    sim = similarity_int8(c0.codes, c1.codes)
+    to_cosine = 1.0 / (c0.scale * c1.scale)
+    err = (0.5 * (c0.l1 + int(c1.l1.max())) + 0.25 * d0.shape[1]) * to_cosine + 1e-5  # 1e-5: float32 rounding of d*s
     best = sim.max(axis=1)[: len(d0)] * to_cosine
     keep = np.flatnonzero(best + err > min_cosine)
     if len(keep) == 0:
@@ -153,7 +189,8 @@ class MutualNearestNeighbour:
 
     confidence = (cos - min_cosine) / (1 - min_cosine), so the weakest accepted match scores 0 and an exact one 1.
     `precision` is that of the similarity products: float32, or int8 (`mutual_nearest_int8`: the int8 product picks
-    the rows that can match, float32 decides among them, so the pairs are float32's at a fraction of its cost).
+    the rows that can match, float32 decides among them, so the pairs are float32's at a fraction of its cost; the
+    descriptor arrays' codes are cached by identity, so arrays matched in int8 must not be changed in place).
     """
 
     name = "mnn"
