@@ -26,8 +26,8 @@ demo: $(STAMP)
 # fault injection, the 10 000-frame load test, end-to-end accuracy, the bench smoke suite), in two pytest-xdist
 # workers, each test module on one worker (--dist loadfile: a module's fixtures, such as a built database, are
 # built once). One worker left a core idle while tests waited on servers, subprocesses and single-threaded work: on
-# a 2-core AMD EPYC a clean clone took 1826 s serially (7acb4b4) and 1199 s in two workers (c69bd26,
-# docs/bench/ci-c69bd26.txt).
+# a 2-core AMD EPYC a clean clone took 1826 s serially (7acb4b4) and 950 s in two workers (a8e4190,
+# docs/bench/ci-a8e4190.txt).
 # `make test-fast` skips the tests marked slow.
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile
